@@ -1,0 +1,7 @@
+//! Embeds the folder of the libtorch that torch-sys linked as an rpath, so the `rtrl` binary
+//! and the root package's tests find libtorch without LD_LIBRARY_PATH.
+fn main() {
+    if let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{lib}");
+    }
+}

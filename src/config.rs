@@ -1,0 +1,71 @@
+//! The one TOML config file that drives every command: defaults for everything, unknown keys
+//! refused with the key and the line, flags applied on top.
+
+use std::path::Path;
+
+use agent::device::DeviceChoice;
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+
+/// Every setting rtrl reads, with its default.
+#[derive(Clone, Debug, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Seed of every random draw (networks, environments, sampling).
+    pub seed: u64,
+    /// Where tensors live: `auto` (CUDA when available), `cpu`, `cuda` or `cuda:N`.
+    pub device: DeviceChoice,
+}
+
+impl Config {
+    /// Reads and validates a config file; every key it leaves out keeps its default.
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read config file {}", path.display()))?;
+        Self::parse(&text).with_context(|| format!("invalid config file {}", path.display()))
+    }
+
+    pub fn parse(text: &str) -> anyhow::Result<Self> {
+        Ok(toml::from_str(text)?)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("the config is plain TOML data")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_means_defaults() {
+        assert_eq!(Config::parse("").unwrap(), Config::default());
+    }
+
+    #[test]
+    fn printed_config_reads_back() {
+        let config = Config {
+            seed: 42,
+            device: DeviceChoice::Cuda(1),
+        };
+        assert_eq!(Config::parse(&config.to_toml()).unwrap(), config);
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_its_line() {
+        let err = Config::parse("seed = 1\nsed = 2\n").unwrap_err();
+        let text = format!("{err:#}");
+        assert!(text.contains("unknown field `sed`"), "{text}");
+        assert!(text.contains("line 2"), "{text}");
+    }
+
+    #[test]
+    fn bad_device_says_what_is_allowed() {
+        let err = Config::parse("device = \"gpu\"").unwrap_err();
+        assert!(
+            format!("{err:#}").contains("use auto, cpu, cuda or cuda:N"),
+            "{err:#}"
+        );
+    }
+}

@@ -1,0 +1,119 @@
+//! `rtrl`: the command line. Wiring only: every capability lives in a workspace crate.
+
+mod config;
+
+use std::path::PathBuf;
+
+use agent::device::DeviceChoice;
+use agent::torch_check::{self, FitReport};
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use config::Config;
+
+#[derive(Parser)]
+#[command(
+    name = "rtrl",
+    version,
+    about = "Learns to drive racing games from pixels, in real time"
+)]
+struct Cli {
+    /// TOML config file (every key optional; see `rtrl config`).
+    #[arg(long, global = true, env = "RTRL_CONFIG")]
+    config: Option<PathBuf>,
+    /// Overrides `device` of the config: auto, cpu, cuda or cuda:N.
+    #[arg(long, global = true)]
+    device: Option<DeviceChoice>,
+    /// Overrides `seed` of the config.
+    #[arg(long, global = true)]
+    seed: Option<u64>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train a driver on the built-in track (for now: the libtorch learning check, see below).
+    Train,
+    /// Check this installation: libtorch links, CUDA is seen, a small network learns.
+    Doctor {
+        /// Print the report as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print the effective config (defaults, then the file, then flags) as TOML.
+    Config,
+}
+
+/// Full-batch Adam steps of the libtorch learning check.
+const CHECK_STEPS: usize = 600;
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let config = effective_config(&cli)?;
+    match cli.command {
+        Command::Train => {
+            println!(
+                "rtrl train: SAC on the built-in track is not implemented yet (issue 7).\n\
+                 Running what exists today instead: the libtorch learning check."
+            );
+            let report = run_check(&config)?;
+            print_report(&report);
+        }
+        Command::Doctor { json } => {
+            let report = run_check(&config)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                print_report(&report);
+            }
+        }
+        Command::Config => print!("{}", config.to_toml()),
+    }
+    Ok(())
+}
+
+fn effective_config(cli: &Cli) -> anyhow::Result<Config> {
+    let mut config = match &cli.config {
+        Some(path) => Config::load(path)?,
+        None => Config::default(),
+    };
+    if let Some(device) = cli.device {
+        config.device = device;
+    }
+    if let Some(seed) = cli.seed {
+        config.seed = seed;
+    }
+    Ok(config)
+}
+
+fn run_check(config: &Config) -> anyhow::Result<FitReport> {
+    let device = config.device.resolve().context("choosing the device")?;
+    tracing::info!(?device, "fitting a 2-64-64-1 MLP with Adam");
+    let seed = i64::try_from(config.seed).context("seed must be below 2^63")?;
+    let report = torch_check::fit_regression(device, seed, CHECK_STEPS);
+    anyhow::ensure!(
+        report.final_loss.is_finite() && report.loss_reduction() > 10.0,
+        "libtorch runs but did not learn: loss {:.4} → {:.4}",
+        report.initial_loss,
+        report.final_loss
+    );
+    Ok(report)
+}
+
+fn print_report(report: &FitReport) {
+    println!(
+        "libtorch OK on {} (CUDA available: {}): regression loss {:.4} → {:.6} in {} Adam steps, {:.0}× smaller",
+        report.device,
+        report.cuda_available,
+        report.initial_loss,
+        report.final_loss,
+        report.steps,
+        report.loss_reduction()
+    );
+}

@@ -1,0 +1,119 @@
+#!/usr/bin/env bash
+# ./x — rtrl's one-command set-up, build, train and test. Run `./x help`.
+#
+# Set-up (idempotent, fast once done): the apt packages the live stack builds and tests with
+# (installed when run as root, otherwise listed), a venv with torch==2.13.0 cached outside the
+# clone in ~/.cache/rtrl (shared by every clone and CI), and .cargo/config.toml pointing cargo
+# at that libtorch, so plain `cargo build` / `cargo test` work afterwards. The binaries find
+# libtorch through an rpath: nothing needs exporting.
+set -euo pipefail
+cd "$(dirname "$0")"
+
+TORCH_VERSION=2.13.0
+CACHE_DIR=${RTRL_CACHE_DIR:-$HOME/.cache/rtrl}
+VENV=$CACHE_DIR/venv-torch-$TORCH_VERSION
+# DESIGN.md §10: what xcap (window capture), enigo/x11rb (keys), minifb (the sim window) and
+# bindgen need to build, plus Xvfb and an EWMH window manager for the live tests.
+APT_PACKAGES=(pkg-config libclang-dev libxcb1-dev libxcb-shm0-dev libxcb-randr0-dev
+  libgbm-dev libpipewire-0.3-dev libwayland-dev libegl-dev libxkbcommon-dev
+  xvfb xauth openbox)
+
+say() { printf '\033[1m./x:\033[0m %s\n' "$*" >&2; }
+
+setup_apt() {
+  local missing=()
+  for pkg in "${APT_PACKAGES[@]}"; do
+    dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q 'install ok installed' || missing+=("$pkg")
+  done
+  python3 -c 'import ensurepip, venv' 2>/dev/null || missing+=(python3-venv)
+  [ ${#missing[@]} -eq 0 ] && return
+  if [ "$(id -u)" -eq 0 ]; then
+    say "installing apt packages: ${missing[*]}"
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq
+    apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+  else
+    say "missing system packages; install them with:"
+    say "  sudo apt-get install ${missing[*]}"
+    exit 1
+  fi
+}
+
+setup_torch() {
+  if [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -c \
+      "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '$TORCH_VERSION')" 2>/dev/null; then
+    return
+  fi
+  say "creating $VENV with torch==$TORCH_VERSION (once; about 1.5 min and 4.7 GB)"
+  rm -rf "$VENV"
+  mkdir -p "$CACHE_DIR"
+  python3 -m venv "$VENV.partial"
+  "$VENV.partial/bin/pip" install -q --disable-pip-version-check "torch==$TORCH_VERSION"
+  mv "$VENV.partial" "$VENV"
+}
+
+setup_cargo_config() {
+  local torch abi
+  torch=$("$VENV/bin/python" -c 'import torch, os; print(os.path.dirname(torch.__file__))' 2>/dev/null)
+  abi=$("$VENV/bin/python" -c 'import torch; print(int(torch._C._GLIBCXX_USE_CXX11_ABI))' 2>/dev/null)
+  mkdir -p .cargo
+  local wanted
+  wanted=$(cat <<TOML
+# Written by ./x setup for this machine (ignored by git; ./x setup writes it again).
+# The libtorch of the cached torch==$TORCH_VERSION venv, as LIBTORCH_USE_PYTORCH=1 would find it.
+[env]
+LIBTORCH = "$torch"
+LIBTORCH_CXX11_ABI = "$abi"
+TOML
+)
+  [ -f .cargo/config.toml ] && [ "$(cat .cargo/config.toml)" = "$wanted" ] && return
+  printf '%s\n' "$wanted" > .cargo/config.toml
+  say "wrote .cargo/config.toml (LIBTORCH=$torch)"
+}
+
+setup() {
+  command -v cargo >/dev/null || { say "cargo not found: install Rust with rustup first"; exit 1; }
+  setup_apt
+  setup_torch
+  setup_cargo_config
+}
+
+# Starts Xvfb and openbox on a free display unless one is already there; stops them (by PID)
+# when this script exits.
+ensure_display() {
+  unset WAYLAND_DISPLAY XDG_SESSION_TYPE
+  [ -n "${DISPLAY:-}" ] && return
+  local n=99
+  while [ -e "/tmp/.X11-unix/X$n" ] || [ -e "/tmp/.X$n-lock" ]; do n=$((n + 1)); done
+  Xvfb ":$n" -screen 0 1280x1024x24 -nolisten tcp >/dev/null 2>&1 &
+  local xvfb=$!
+  trap "kill $xvfb 2>/dev/null || true" EXIT
+  for _ in $(seq 100); do [ -e "/tmp/.X11-unix/X$n" ] && break; sleep 0.05; done
+  [ -e "/tmp/.X11-unix/X$n" ] || { say "Xvfb did not start on :$n"; exit 1; }
+  export DISPLAY=":$n"
+  openbox >/dev/null 2>&1 &
+  local wm=$!
+  trap "kill $wm $xvfb 2>/dev/null || true" EXIT
+  say "started Xvfb (pid $xvfb) and openbox (pid $wm) on $DISPLAY"
+}
+
+case "${1:-help}" in
+  setup) setup ;;
+  build) setup; cargo build --release --bin rtrl ;;
+  train)
+    shift; setup
+    cargo build --release --bin rtrl
+    target/release/rtrl train "$@" ;;
+  test)
+    shift; setup; ensure_display
+    cargo test --workspace "$@" ;;
+  help | -h | --help)
+    cat <<HELP
+./x setup      install what rtrl needs (apt packages when root, torch venv, cargo config)
+./x build      set up, then build target/release/rtrl
+./x train ...  set up, build, then run \`rtrl train ...\` on the built-in track
+./x test ...   set up, start Xvfb + openbox when no display is set, run \`cargo test --workspace ...\`
+HELP
+    ;;
+  *) say "unknown command '$1' (try ./x help)"; exit 2 ;;
+esac
