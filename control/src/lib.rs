@@ -4,3 +4,7 @@
 //! keyboard (enigo) or a virtual gamepad (vigem-client, behind `cfg(windows)`), sends only
 //! changes, and releases every key and trigger on every exit path, panics included. It links
 //! no libtorch and type-checks for Windows.
+
+mod action;
+
+pub use action::Action;

@@ -3,3 +3,7 @@
 //! It reads the OpenPlanet protocol (11 little-endian f32 per game frame, DESIGN.md §6),
 //! records and resamples demonstration laps, and turns progress along such a lap into a reward
 //! with the episode-end rules. It links no libtorch and type-checks for Windows.
+
+pub mod telemetry;
+
+pub use telemetry::Telemetry;

@@ -3,3 +3,17 @@
 //! Tracks with black border walls, a deterministic car model, a driver's-view renderer drawn
 //! like the game, the `rtrl-sim` window and its telemetry server speaking the same protocol as
 //! the game's plugin (DESIGN.md §9). It links no libtorch and type-checks for Windows.
+
+pub mod autopilot;
+pub mod car;
+pub mod generator;
+pub mod picture;
+pub mod profile;
+pub mod render;
+pub mod track;
+pub mod world;
+
+pub use autopilot::Autopilot;
+pub use car::{CarParams, CarState};
+pub use track::{Track, TrackError, TrackSpec};
+pub use world::World;

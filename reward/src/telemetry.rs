@@ -1,0 +1,106 @@
+//! The OpenPlanet telemetry frame: 11 little-endian f32 per game frame, no header
+//! (DESIGN.md §6).
+
+/// Bytes in one frame of the plain protocol.
+pub const FRAME_BYTES: usize = 44;
+
+/// One game frame of telemetry, in the order the plugin writes it.
+///
+/// Units follow the game: speed in km/h, distance driven and position in metres with `y` up
+/// (so the ground plane is `x`, `z`), steer in [-1, 1], gas in [0, 1], brake and finished 0 or 1,
+/// gear 0 (reverse/neutral) to 5, rpm.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Telemetry {
+    pub speed: f32,
+    pub distance: f32,
+    pub x: f32,
+    pub y: f32,
+    pub z: f32,
+    pub steer: f32,
+    pub gas: f32,
+    pub brake: f32,
+    pub finished: f32,
+    pub gear: f32,
+    pub rpm: f32,
+}
+
+impl Telemetry {
+    pub fn to_le_bytes(&self) -> [u8; FRAME_BYTES] {
+        let mut bytes = [0; FRAME_BYTES];
+        for (chunk, value) in bytes.chunks_exact_mut(4).zip(self.to_array()) {
+            chunk.copy_from_slice(&value.to_le_bytes());
+        }
+        bytes
+    }
+
+    pub fn from_le_bytes(bytes: &[u8; FRAME_BYTES]) -> Self {
+        let mut values = [0.0; 11];
+        for (value, chunk) in values.iter_mut().zip(bytes.chunks_exact(4)) {
+            *value = f32::from_le_bytes(chunk.try_into().expect("4-byte chunk"));
+        }
+        Self::from_array(values)
+    }
+
+    pub fn to_array(&self) -> [f32; 11] {
+        [
+            self.speed,
+            self.distance,
+            self.x,
+            self.y,
+            self.z,
+            self.steer,
+            self.gas,
+            self.brake,
+            self.finished,
+            self.gear,
+            self.rpm,
+        ]
+    }
+
+    pub fn from_array(v: [f32; 11]) -> Self {
+        let [
+            speed,
+            distance,
+            x,
+            y,
+            z,
+            steer,
+            gas,
+            brake,
+            finished,
+            gear,
+            rpm,
+        ] = v;
+        Self {
+            speed,
+            distance,
+            x,
+            y,
+            z,
+            steer,
+            gas,
+            brake,
+            finished,
+            gear,
+            rpm,
+        }
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.finished >= 0.5
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_round_trips_in_plugin_order() {
+        let frame = Telemetry::from_array(std::array::from_fn(|i| i as f32 * 1.5 - 2.0));
+        let bytes = frame.to_le_bytes();
+        assert_eq!(&bytes[0..4], &(-2.0f32).to_le_bytes());
+        assert_eq!(&bytes[40..44], &13.0f32.to_le_bytes());
+        assert_eq!(Telemetry::from_le_bytes(&bytes), frame);
+    }
+}
