@@ -1,6 +1,7 @@
 //! `rtrl`: the command line. Wiring only: every capability lives in a workspace crate.
 
 mod config;
+mod sim;
 
 use std::path::PathBuf;
 
@@ -42,6 +43,8 @@ enum Command {
     },
     /// Print the effective config (defaults, then the file, then flags) as TOML.
     Config,
+    /// Play or host the synthetic game: a real-time `rtrl-sim` window and its telemetry server.
+    Sim(sim::SimArgs),
 }
 
 /// Full-batch Adam steps of the libtorch learning check.
@@ -74,6 +77,7 @@ fn main() -> anyhow::Result<()> {
             }
         }
         Command::Config => print!("{}", config.to_toml()),
+        Command::Sim(args) => sim::run(args)?,
     }
     Ok(())
 }

@@ -6,14 +6,16 @@
 
 pub mod autopilot;
 pub mod car;
+pub mod game;
 pub mod generator;
 pub mod picture;
 pub mod profile;
 pub mod render;
+pub mod server;
 pub mod track;
 pub mod world;
 
 pub use autopilot::Autopilot;
 pub use car::{CarParams, CarState};
 pub use track::{Track, TrackError, TrackSpec};
-pub use world::World;
+pub use world::{StartSpread, World};

@@ -46,7 +46,7 @@ pub enum TrackError {
         path: String,
         source: toml::de::Error,
     },
-    #[error("unknown track `{0}`; built-in tracks: {list}", list = BUILT_IN.iter().map(|(name, _)| *name).collect::<Vec<_>>().join(", "))]
+    #[error("unknown track `{0}`; built-in tracks: {list}; or generated-SEED, or a .toml file", list = BUILT_IN.iter().map(|(name, _)| *name).collect::<Vec<_>>().join(", "))]
     Unknown(String),
     #[error("track `{name}`: {problem}")]
     Invalid { name: String, problem: String },
@@ -119,10 +119,15 @@ impl TrackSpec {
         })
     }
 
-    /// A built-in track by name, or a track file when `name_or_path` ends in `.toml`.
+    /// A built-in track by name, `generated-SEED` for the generator's track of that seed, or
+    /// a track file when `name_or_path` ends in `.toml`.
     pub fn find(name_or_path: &str) -> Result<Self, TrackError> {
         if name_or_path.ends_with(".toml") {
             Self::load(Path::new(name_or_path))
+        } else if let Some(seed) = name_or_path.strip_prefix("generated-") {
+            seed.parse()
+                .map(crate::generator::generate)
+                .map_err(|_| TrackError::Unknown(name_or_path.to_owned()))
         } else {
             Self::built_in(name_or_path)
         }
@@ -533,6 +538,15 @@ mod tests {
         }];
         let err = Track::build(&spec(false, tight)).unwrap_err().to_string();
         assert!(err.contains("radius must be at least"), "{err}");
+    }
+
+    #[test]
+    fn generated_tracks_are_found_by_seed() {
+        assert_eq!(
+            TrackSpec::find("generated-3").unwrap(),
+            crate::generator::generate(3)
+        );
+        assert!(TrackSpec::find("generated-x").is_err());
     }
 
     #[test]

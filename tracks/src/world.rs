@@ -4,6 +4,8 @@
 use std::sync::Arc;
 
 use control::Action;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use reward::Telemetry;
 
 use crate::car::{CarParams, CarState};
@@ -28,6 +30,16 @@ pub struct World {
     finish_time: Option<f64>,
     wall_contacts: u64,
     last_action: Action,
+    start_spread: StartSpread,
+}
+
+/// How far a seeded reset may place the car from the exact start pose.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StartSpread {
+    /// Largest sideways offset from the centreline, metres.
+    pub lateral: f64,
+    /// Largest heading error, radians.
+    pub heading: f64,
 }
 
 impl World {
@@ -43,12 +55,42 @@ impl World {
             finish_time: None,
             wall_contacts: 0,
             last_action: Action::default(),
+            start_spread: StartSpread::default(),
         }
+    }
+
+    /// Seeded resets start within `spread` of the start pose (none by default: every start is
+    /// the same, as in the game).
+    pub fn with_start_spread(mut self, spread: StartSpread) -> Self {
+        self.start_spread = spread;
+        self
     }
 
     /// Back on the start line, standing still (a respawn).
     pub fn reset(&mut self) {
-        *self = Self::new(self.track.clone(), self.car.clone());
+        let spread = self.start_spread;
+        *self = Self::new(self.track.clone(), self.car.clone()).with_start_spread(spread);
+    }
+
+    /// A respawn with the start pose drawn from `seed` within the start spread.
+    pub fn reset_with_seed(&mut self, seed: u64) {
+        self.reset();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut draw = |limit: f64| {
+            if limit > 0.0 {
+                rng.random_range(-limit..=limit)
+            } else {
+                0.0
+            }
+        };
+        let (lateral, heading) = (
+            draw(self.start_spread.lateral),
+            draw(self.start_spread.heading),
+        );
+        let normal = self.state.heading + std::f64::consts::FRAC_PI_2;
+        self.state.position[0] += lateral * normal.cos();
+        self.state.position[1] += lateral * normal.sin();
+        self.state.heading += heading;
     }
 
     /// Advances `duration` seconds (rounded to whole physics steps) under `action`. After the
@@ -147,5 +189,103 @@ impl World {
             gear: self.state.gear(&self.car) as f32,
             rpm: self.state.rpm(&self.car) as f32,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::autopilot::Autopilot;
+    use crate::generator::generate;
+    use crate::render::{Appearance, Camera, Raster, Renderer};
+
+    /// Frames and telemetry bytes of an autopilot drive from a seeded start.
+    fn drive(seed: u64) -> (Vec<u8>, Vec<u8>) {
+        let track = Arc::new(Track::build(&generate(seed)).unwrap());
+        let spread = StartSpread {
+            lateral: 2.0,
+            heading: 0.05,
+        };
+        let mut world = World::new(track.clone(), CarParams::default()).with_start_spread(spread);
+        world.reset_with_seed(seed);
+        let pilot = Autopilot::new(&world);
+        let raster = Arc::new(Raster::new(&track));
+        let look = Appearance::varied(seed);
+        let renderer = Renderer::new(&track, raster, 256, 128, Camera::default(), look);
+        let (mut frames, mut telemetry) = (Vec::new(), Vec::new());
+        let mut frame = vec![0; 4 * 256 * 128];
+        for _ in 0..100 {
+            world.advance(pilot.act(&world), 0.05);
+            renderer.render(world.pose(), &mut frame);
+            frames.extend_from_slice(&frame);
+            telemetry.extend_from_slice(&world.telemetry().to_le_bytes());
+        }
+        (frames, telemetry)
+    }
+
+    #[test]
+    fn same_seed_same_frames_and_telemetry_bit_for_bit() {
+        let (frames, telemetry) = drive(4);
+        let (again_frames, again_telemetry) = drive(4);
+        assert!(frames == again_frames, "frames differ");
+        assert_eq!(telemetry, again_telemetry);
+        let (other_frames, _) = drive(5);
+        assert!(frames != other_frames, "another seed drew the same");
+    }
+
+    #[test]
+    fn seeded_start_stays_within_the_spread() {
+        let track = Arc::new(Track::find("oval").unwrap());
+        let spread = StartSpread {
+            lateral: 1.5,
+            heading: 0.1,
+        };
+        let mut world = World::new(track.clone(), CarParams::default()).with_start_spread(spread);
+        for seed in 0..20 {
+            world.reset_with_seed(seed);
+            let [_, y] = world.state().position;
+            assert!(y.abs() <= 1.5 && world.state().heading.abs() <= 0.1);
+        }
+        world.reset();
+        assert_eq!(world.state().position, track.points[track.start_index]);
+    }
+
+    #[test]
+    fn walls_cost_speed_and_keep_the_car_on_the_road() {
+        let track = Arc::new(Track::find("oval").unwrap());
+        let mut world = World::new(track.clone(), CarParams::default());
+        // Flat out and steering hard left from the start: into the left wall of the straight.
+        for _ in 0..60 {
+            world.advance(Action::new(1.0, 0.0, -1.0), 0.05);
+        }
+        assert!(world.wall_contacts() > 0);
+        let lateral = track.project(world.state().position).lateral;
+        assert!(
+            lateral.abs() <= track.half_width - world.car().half_width + 1e-9,
+            "{lateral}"
+        );
+        let free_speed = {
+            let mut free = World::new(track, CarParams::default());
+            free.advance(Action::new(1.0, 0.0, 0.0), 3.0);
+            free.state().speed
+        };
+        assert!(
+            world.state().speed < free_speed,
+            "{} vs {free_speed}",
+            world.state().speed
+        );
+    }
+
+    #[test]
+    fn telemetry_reports_the_finish_and_keeps_it() {
+        let track = Arc::new(Track::find("oval").unwrap());
+        let mut world = World::new(track, CarParams::default());
+        let pilot = Autopilot::new(&world);
+        let lap = pilot.drive_lap(&mut world, 0.05, 120.0);
+        assert!(lap.finish_time.is_some());
+        let finished = world.telemetry();
+        assert!(finished.is_finished());
+        world.advance(Action::new(1.0, 0.0, 0.0), 1.0);
+        assert_eq!(world.telemetry(), finished);
     }
 }

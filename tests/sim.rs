@@ -1,0 +1,240 @@
+//! `rtrl sim` as a process: telemetry over real loopback TCP, the window on a real X server.
+
+use std::io::{BufRead, BufReader, Read};
+use std::net::TcpStream;
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use reward::Telemetry;
+use reward::telemetry::FRAME_BYTES;
+
+/// A child process killed (by PID) and reaped when the test ends, pass or fail.
+struct Running(Child);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts `rtrl sim ARGS --port 0` and returns it with the telemetry address it printed.
+fn start_sim(args: &[&str]) -> (Running, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rtrl"))
+        .arg("sim")
+        .args(args)
+        .args(["--port", "0"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start rtrl sim");
+    let stdout = child.stdout.take().expect("piped stdout");
+    let running = Running(child);
+    let mut line = String::new();
+    BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("first line");
+    let address = line
+        .trim()
+        .rsplit_once("telemetry on ")
+        .map(|(_, address)| address.to_owned())
+        .unwrap_or_else(|| panic!("no telemetry address in {line:?}"));
+    (running, address)
+}
+
+fn read_frame(stream: &mut TcpStream) -> Telemetry {
+    let mut bytes = [0; FRAME_BYTES];
+    stream
+        .read_exact(&mut bytes)
+        .expect("a whole 44-byte frame");
+    Telemetry::from_le_bytes(&bytes)
+}
+
+#[test]
+fn headless_autopilot_serves_until_the_finish_then_keeps_the_finished_state() {
+    let (_sim, address) = start_sim(&[
+        "--headless",
+        "--autopilot",
+        "--track",
+        "classic",
+        "--time-scale",
+        "10",
+    ]);
+    let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
+    stream
+        .set_read_timeout(Some(Duration::from_secs(5)))
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut last = read_frame(&mut stream);
+    let mut frames = 1;
+    while !last.is_finished() {
+        assert!(Instant::now() < deadline, "no finish within 30 s: {last:?}");
+        let frame = read_frame(&mut stream);
+        assert!(
+            frame.distance >= last.distance,
+            "distance went back: {last:?} → {frame:?}"
+        );
+        last = frame;
+        frames += 1;
+    }
+    assert!(frames > 100, "only {frames} frames before the finish");
+    assert!(last.distance > 1600.0, "finished after {} m", last.distance);
+    for _ in 0..20 {
+        let frame = read_frame(&mut stream);
+        assert!(frame.is_finished());
+        assert_eq!(
+            (frame.x, frame.z, frame.distance),
+            (last.x, last.z, last.distance)
+        );
+    }
+}
+
+fn rtrl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rtrl"))
+        .args(args)
+        .output()
+        .expect("run rtrl")
+}
+
+#[test]
+fn info_prints_limit_and_autopilot_laps_of_every_built_in_track() {
+    let out = rtrl(&["sim", "--info"]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    for name in ["classic", "oval", "technical", "long"] {
+        let line = text
+            .lines()
+            .find(|line| line.starts_with(name))
+            .unwrap_or_else(|| panic!("{name} missing from {text}"));
+        let columns: Vec<&str> = line.split_whitespace().collect();
+        let limit: f64 = columns[2].parse().unwrap();
+        let autopilot: f64 = columns[3].parse().unwrap();
+        assert!(limit > 10.0 && autopilot > limit, "{line}");
+        assert_eq!(columns[4], "0", "wall contacts: {line}");
+    }
+}
+
+#[test]
+fn unknown_track_and_bad_size_are_clear_errors() {
+    let out = rtrl(&["sim", "--info", "--track", "monza"]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr)
+            .contains("unknown track `monza`; built-in tracks: classic")
+    );
+    let out = rtrl(&["sim", "--size", "958by488"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is not WIDTHxHEIGHT"));
+}
+
+#[test]
+fn window_titled_rtrl_sim_opens_on_the_x_display() {
+    if std::env::var_os("DISPLAY").is_none() {
+        eprintln!("skipped: no DISPLAY (./x test starts Xvfb and openbox)");
+        return;
+    }
+    let (_sim, address) = start_sim(&["--autopilot", "--track", "oval", "--size", "256x128"]);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let tree = Command::new("xwininfo")
+            .args(["-root", "-tree"])
+            .output()
+            .expect("xwininfo (apt package x11-utils)");
+        let tree = String::from_utf8_lossy(&tree.stdout);
+        if let Some(line) = tree.lines().find(|line| line.contains("\"rtrl-sim\"")) {
+            assert!(line.contains("256x128"), "{line}");
+            break;
+        }
+        assert!(Instant::now() < deadline, "no rtrl-sim window:\n{tree}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
+    stream
+        .set_read_timeout(Some(Duration::from_secs(5)))
+        .unwrap();
+    let first = read_frame(&mut stream);
+    std::thread::sleep(Duration::from_millis(500));
+    let mut later = read_frame(&mut stream);
+    for _ in 0..10 {
+        later = read_frame(&mut stream);
+    }
+    assert!(
+        later.x > first.x,
+        "the autopilot drives in the window: {first:?} → {later:?}"
+    );
+}
+
+/// Runs `xdotool ARGS` against the display of the test.
+fn xdotool(args: &[&str]) -> String {
+    let out = Command::new("xdotool")
+        .args(args)
+        .output()
+        .expect("xdotool (apt package xdotool)");
+    assert!(
+        out.status.success(),
+        "xdotool {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).trim().to_owned()
+}
+
+/// The newest frame: reads until the socket has had nothing new for a moment.
+fn newest_frame(stream: &mut TcpStream) -> Telemetry {
+    let mut frame = read_frame(stream);
+    let started = Instant::now();
+    while started.elapsed() < Duration::from_millis(150) {
+        frame = read_frame(stream);
+    }
+    frame
+}
+
+#[test]
+fn window_reads_the_arrow_keys_and_backspace_respawns() {
+    if std::env::var_os("DISPLAY").is_none() {
+        eprintln!("skipped: no DISPLAY (./x test starts Xvfb and openbox)");
+        return;
+    }
+    let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let window = loop {
+        let found = Command::new("xdotool")
+            .args(["search", "--name", "^rtrl-sim$"])
+            .output()
+            .expect("xdotool (apt package xdotool)");
+        let found = String::from_utf8_lossy(&found.stdout).trim().to_owned();
+        if let Some(id) = found.lines().next() {
+            break id.to_owned();
+        }
+        assert!(Instant::now() < deadline, "no rtrl-sim window");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    xdotool(&["windowactivate", "--sync", &window]);
+    let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
+    stream
+        .set_read_timeout(Some(Duration::from_secs(5)))
+        .unwrap();
+    assert_eq!(
+        newest_frame(&mut stream).speed,
+        0.0,
+        "stands still without keys"
+    );
+    xdotool(&["keydown", "Up"]);
+    std::thread::sleep(Duration::from_millis(800));
+    let driving = newest_frame(&mut stream);
+    xdotool(&["keyup", "Up"]);
+    assert!(
+        driving.speed > 15.0 && driving.gas == 1.0,
+        "Up is the gas: {driving:?}"
+    );
+    // Held for a few game frames, as a person presses it (a tap within one frame is unseen).
+    xdotool(&["keydown", "BackSpace"]);
+    std::thread::sleep(Duration::from_millis(100));
+    xdotool(&["keyup", "BackSpace"]);
+    std::thread::sleep(Duration::from_millis(200));
+    let respawned = newest_frame(&mut stream);
+    assert_eq!(
+        (respawned.speed, respawned.distance),
+        (0.0, 0.0),
+        "{respawned:?}"
+    );
+}
