@@ -21,6 +21,21 @@ const UNITS_PER_METRE: f32 = 32.0;
 const BLOCK: usize = 4;
 /// Raster units (1/32 m) per unit of the coarse raster (1/4 m).
 const UNITS_PER_BLOCK_UNIT: f32 = UNITS_PER_METRE / 4.0;
+
+/// A distance limit in raster units as the coarse raster's threshold: `ceil(limit / 8)`.
+fn block_limit(limit: f64) -> u8 {
+    // Through f32 as the fine comparison sees the limit; u8::MAX never passes a `<` test.
+    (limit as f32 / UNITS_PER_BLOCK_UNIT)
+        .ceil()
+        .clamp(0.0, 254.0) as u8
+}
+
+#[derive(Clone, Copy)]
+enum Material {
+    Road,
+    Border,
+    OffRoad,
+}
 /// How far past the border the raster keeps exact distances, metres.
 const MARGIN: f64 = 14.0;
 /// Widest border widening at a distance, metres (keeps thin far borders visible).
@@ -263,6 +278,10 @@ struct RowGeometry {
     /// Road below this distance (1/32 m), border below `border_limit`.
     road_limit: f32,
     border_limit: f32,
+    /// The same limits for the coarse raster's whole 1/4 m units: a unit value `v` is below
+    /// a limit `L` exactly when `v < ceil(L / 8)`.
+    road_block: u8,
+    border_block: u8,
     /// Sky colour of the row (sky rows only).
     sky: [u8; 4],
 }
@@ -327,6 +346,8 @@ impl Renderer {
                             lateral_per_column: d / focal / f64::from(CELL),
                             road_limit: ((road - widening) * units) as f32,
                             border_limit: ((road + border + widening) * units) as f32,
+                            road_block: block_limit((road - widening) * units),
+                            border_block: block_limit((road + border + widening) * units),
                             sky,
                         }
                     }
@@ -335,6 +356,8 @@ impl Renderer {
                         lateral_per_column: 0.0,
                         road_limit: 0.0,
                         border_limit: 0.0,
+                        road_block: 0,
+                        border_block: 0,
                         sky: if ahead.is_some() {
                             palette.off_road[3]
                         } else {
@@ -475,41 +498,44 @@ impl View<'_> {
         let renderer = self.renderer;
         let palette = &renderer.palette;
         let raster = &renderer.raster;
-        let (ix, iy) = ((gx >> 16) as usize, (gy >> 16) as usize);
-        if gx < 0 || gy < 0 || ix + 1 >= raster.columns || iy + 1 >= raster.rows {
+        // Negative coordinates become huge indices and fail the bound like those past the end.
+        let (ix, iy) = ((gx >> 16) as u64 as usize, (gy >> 16) as u64 as usize);
+        if ix >= raster.columns - 1 || iy >= raster.rows - 1 {
             return palette.off_road[3];
         }
-        // The bilinear distance lies between the least and greatest corner of its cell: when
-        // the block's range is on one side of a limit, the block settles the pixel without
-        // the full raster (bit-identical: the same comparison outcome).
+        // The bilinear distance lies between the least and greatest corner of its cell, so
+        // when the block's whole range is on one side of a limit the block settles the pixel
+        // without the full raster, with the same outcome as the bilinear comparison.
         let [low, high] = raster.blocks[(iy / BLOCK) * raster.block_columns + ix / BLOCK];
-        let low = f32::from(low) * UNITS_PER_BLOCK_UNIT;
-        let high = if high == u8::MAX {
-            f32::INFINITY
-        } else {
-            f32::from(high) * UNITS_PER_BLOCK_UNIT
-        };
-        let (road_limit, border_limit) = (geometry.road_limit, geometry.border_limit);
-        let distance = if high < road_limit
-            || (low >= road_limit && (high < border_limit || low >= border_limit))
-        {
-            low
+        let material = if high < geometry.road_block {
+            Material::Road
+        } else if low >= geometry.road_block && high < geometry.border_block {
+            Material::Border
+        } else if low >= geometry.border_block {
+            Material::OffRoad
         } else {
             let fraction = |g: Fixed| (g & 0xffff) as f32 / FIXED_ONE as f32;
-            raster.bilinear(iy * raster.columns + ix, fraction(gx), fraction(gy))
+            let distance = raster.bilinear(iy * raster.columns + ix, fraction(gx), fraction(gy));
+            if distance < geometry.road_limit {
+                Material::Road
+            } else if distance < geometry.border_limit {
+                Material::Border
+            } else {
+                Material::OffRoad
+            }
         };
         let shade = texture(ix, iy);
-        if distance < road_limit {
-            if self.paints_in_view
-                && let Some(paint) = self.paint(gx, gy)
-            {
-                return paint;
+        match material {
+            Material::Road => {
+                if self.paints_in_view
+                    && let Some(paint) = self.paint(gx, gy)
+                {
+                    return paint;
+                }
+                palette.road[shade]
             }
-            palette.road[shade]
-        } else if distance < border_limit {
-            palette.border[shade]
-        } else {
-            palette.off_road[shade]
+            Material::Border => palette.border[shade],
+            Material::OffRoad => palette.off_road[shade],
         }
     }
 
