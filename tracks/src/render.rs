@@ -15,11 +15,18 @@ use crate::track::Track;
 
 /// Side of one raster cell, metres.
 const CELL: f32 = 0.5;
-/// Raster distances are stored in 1/32 m.
-const UNITS_PER_METRE: f32 = 32.0;
+/// Raster distances are stored in 1/256 m (up to 256 m).
+const UNITS_PER_METRE: f32 = 256.0;
+/// Segments either side of a cell's nearest one that an exact distance looks at.
+const EXACT_WINDOW: isize = 4;
+/// Bilinear distances closer than this to a limit are checked exactly, in raster units (5 cm,
+/// well above the bilinear error of a few millimetres on the tightest turn).
+const EXACT_BAND: f32 = 0.05 * UNITS_PER_METRE;
+/// Widening of the coarse raster's ranges, in its 1/4 m units.
+const BLOCK_SLACK: f32 = 0.1;
 /// Side of a block of the coarse min/max raster, cells.
 const BLOCK: usize = 4;
-/// Raster units (1/32 m) per unit of the coarse raster (1/4 m).
+/// Raster units (1/256 m) per unit of the coarse raster (1/4 m).
 const UNITS_PER_BLOCK_UNIT: f32 = UNITS_PER_METRE / 4.0;
 
 /// A distance limit in raster units as the coarse raster's threshold: `ceil(limit / 8)`.
@@ -38,8 +45,8 @@ enum Material {
 }
 /// How far past the border the raster keeps exact distances, metres.
 const MARGIN: f64 = 14.0;
-/// Widest border widening at a distance, metres (keeps thin far borders visible).
-const MAX_WIDENING: f32 = 6.0;
+/// Widest border widening at a distance, metres: inside the raster's exact margin.
+const MAX_WIDENING: f64 = MARGIN - 1.0;
 /// Half-length of a painted line along the track, metres; size of its checker squares.
 const PAINT_HALF_LENGTH: f32 = 1.0;
 const CHECKER: f32 = 2.0;
@@ -50,13 +57,18 @@ pub struct Raster {
     origin: [f64; 2],
     columns: usize,
     rows: usize,
-    /// Distance to the centreline in 1/32 m, row-major; `u16::MAX` far from the track.
+    /// Distance to the centreline in 1/256 m, row-major; `u16::MAX` far from the track.
     distance: Vec<u16>,
     /// Per block of BLOCK×BLOCK cells: the least and greatest distance of its cells and of the
     /// next row and column (all a bilinear lookup in the block touches), in 1/4 m, rounded
     /// outwards. Small enough to stay in cache; settles most pixels without `distance`.
     blocks: Vec<[u8; 2]>,
     block_columns: usize,
+    /// Nearest centreline segment of each cell, for exact distances near the road edges.
+    nearest: Vec<u32>,
+    /// The centreline (a copy of the track's), and whether it is a loop.
+    points: Vec<[f64; 2]>,
+    closed: bool,
 }
 
 impl Raster {
@@ -68,12 +80,12 @@ impl Raster {
         let columns = ((x1 - x0 + 2.0 * reach + 2.0) / cell).ceil() as usize + 2;
         let rows = ((y1 - y0 + 2.0 * reach + 2.0) / cell).ceil() as usize + 2;
         let mut distance = vec![u16::MAX; columns * rows];
-        // Every second sample (1 m chords: under 1 cm from the true arc on the tightest turn).
-        let stride = 2;
+        let mut nearest = vec![0u32; columns * rows];
+        // Every segment of the centreline, the same 0.5 m chords the physics uses.
         let count = track.segment_count();
-        for start in (0..count).step_by(stride) {
+        for start in 0..count {
             let a = track.points[start];
-            let b = track.points[(start + stride).min(count) % track.points.len()];
+            let b = track.points[(start + 1) % track.points.len()];
             let low = |u: f64, o: f64| (((u - reach - o) / cell).floor().max(0.0)) as usize;
             let (c0, r0) = (
                 low(a[0].min(b[0]), origin[0]),
@@ -91,8 +103,11 @@ impl Raster {
                     let t = (((px - a[0]) * dx + (py - a[1]) * dy) / length2).clamp(0.0, 1.0);
                     let d = (px - a[0] - t * dx).hypot(py - a[1] - t * dy);
                     let code = (d * f64::from(UNITS_PER_METRE)).round().min(65534.0) as u16;
-                    let cell_distance = &mut distance[row * columns + column];
-                    *cell_distance = (*cell_distance).min(code);
+                    let at = row * columns + column;
+                    if code < distance[at] {
+                        distance[at] = code;
+                        nearest[at] = start as u32;
+                    }
                 }
             }
         }
@@ -100,8 +115,13 @@ impl Raster {
         let mut blocks = vec![[u8::MAX, 0]; block_columns * block_rows];
         for row in 0..rows {
             for column in 0..columns {
+                // In 1/4 m, widened by BLOCK_SLACK: the exact distance inside a cell can pass
+                // its corners by a few millimetres where the road curves.
                 let d = f32::from(distance[row * columns + column]) / UNITS_PER_METRE * 4.0;
-                let (low, high) = (d.floor().min(255.0) as u8, d.ceil().min(255.0) as u8);
+                let (low, high) = (
+                    (d - BLOCK_SLACK).floor().clamp(0.0, 255.0) as u8,
+                    (d + BLOCK_SLACK).ceil().min(255.0) as u8,
+                );
                 // This cell is a corner of the lookups of its own block and of the blocks
                 // holding the cell above or to the left.
                 for block_row in [row / BLOCK, row.saturating_sub(1) / BLOCK] {
@@ -119,10 +139,43 @@ impl Raster {
             distance,
             blocks,
             block_columns,
+            nearest,
+            points: track.points.clone(),
+            closed: track.closed,
         }
     }
 
-    /// Bilinear distance to the centreline at a point in raster cells, in 1/32 m; `None` off
+    /// Exact distance, in raster units, from a point (metres) to the centreline segments
+    /// around the nearest segment of cell (`ix`, `iy`).
+    fn exact_distance(&self, ix: usize, iy: usize, [x, y]: [f64; 2]) -> f32 {
+        let count = if self.closed {
+            self.points.len()
+        } else {
+            self.points.len() - 1
+        };
+        let centre = self.nearest[iy * self.columns + ix] as isize;
+        let mut best_squared = f64::INFINITY;
+        for offset in -EXACT_WINDOW..=EXACT_WINDOW {
+            let index = centre + offset;
+            let index = if self.closed {
+                index.rem_euclid(count as isize) as usize
+            } else if index < 0 || index >= count as isize {
+                continue;
+            } else {
+                index as usize
+            };
+            let a = self.points[index];
+            let b = self.points[(index + 1) % self.points.len()];
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let t = (((x - a[0]) * dx + (y - a[1]) * dy) / (dx * dx + dy * dy).max(1e-12))
+                .clamp(0.0, 1.0);
+            let (ex, ey) = (x - a[0] - t * dx, y - a[1] - t * dy);
+            best_squared = best_squared.min(ex * ex + ey * ey);
+        }
+        (best_squared.sqrt() * f64::from(UNITS_PER_METRE)) as f32
+    }
+
+    /// Bilinear distance to the centreline at a point in raster cells, in 1/256 m; `None` off
     /// the raster.
     #[inline(always)]
     fn distance_at(&self, gx: f32, gy: f32) -> Option<f32> {
@@ -275,7 +328,7 @@ struct RowGeometry {
     ahead: Option<f64>,
     /// Lateral raster cells per pixel column.
     lateral_per_column: f64,
-    /// Road below this distance (1/32 m), border below `border_limit`.
+    /// Road below this distance (1/256 m), border below `border_limit`.
     road_limit: f32,
     border_limit: f32,
     /// The same limits for the coarse raster's whole 1/4 m units: a unit value `v` is below
@@ -337,10 +390,11 @@ impl Renderer {
                 });
                 match ahead.filter(|&d| d <= camera.draw_distance) {
                     Some(d) => {
-                        // Ground covered by one pixel, across and along the view.
+                        // Ground covered by one pixel, across and along the view; a lidar step
+                        // moves at most one row and one column, up to √2 of that, so a border
+                        // band 1.5 footprints wide is never stepped over.
                         let footprint = (d / focal).max(d * d / (camera.height * focal));
-                        let widening =
-                            ((footprint - border) / 2.0).clamp(0.0, f64::from(MAX_WIDENING));
+                        let widening = ((1.5 * footprint - border) / 2.0).clamp(0.0, MAX_WIDENING);
                         RowGeometry {
                             ahead: Some(d / f64::from(CELL)),
                             lateral_per_column: d / focal / f64::from(CELL),
@@ -447,9 +501,12 @@ impl Renderer {
     }
 }
 
-/// Raster coordinates in fixed point: 16 fractional bits of a cell.
+/// Raster coordinates in fixed point: 32 fractional bits of a cell (a step error of 2⁻³³
+/// cells stays far below a millimetre across a row).
 type Fixed = i64;
-const FIXED_ONE: f64 = 65536.0;
+const FIXED_BITS: u32 = 32;
+const FIXED_ONE: f64 = (1u64 << FIXED_BITS) as f64;
+const FIXED_FRACTION: Fixed = (1 << FIXED_BITS) - 1;
 
 fn to_fixed(cells: f64) -> Fixed {
     (cells * FIXED_ONE).round() as Fixed
@@ -499,7 +556,10 @@ impl View<'_> {
         let palette = &renderer.palette;
         let raster = &renderer.raster;
         // Negative coordinates become huge indices and fail the bound like those past the end.
-        let (ix, iy) = ((gx >> 16) as u64 as usize, (gy >> 16) as u64 as usize);
+        let (ix, iy) = (
+            (gx >> FIXED_BITS) as u64 as usize,
+            (gy >> FIXED_BITS) as u64 as usize,
+        );
         if ix >= raster.columns - 1 || iy >= raster.rows - 1 {
             return palette.off_road[3];
         }
@@ -514,8 +574,16 @@ impl View<'_> {
         } else if low >= geometry.border_block {
             Material::OffRoad
         } else {
-            let fraction = |g: Fixed| (g & 0xffff) as f32 / FIXED_ONE as f32;
-            let distance = raster.bilinear(iy * raster.columns + ix, fraction(gx), fraction(gy));
+            // Bilinear, and within a few centimetres of an edge the exact distance, so edges
+            // are drawn where the track puts them.
+            let fraction = |g: Fixed| (g & FIXED_FRACTION) as f32 / FIXED_ONE as f32;
+            let mut distance =
+                raster.bilinear(iy * raster.columns + ix, fraction(gx), fraction(gy));
+            if (distance - geometry.road_limit).abs() < EXACT_BAND
+                || (distance - geometry.border_limit).abs() < EXACT_BAND
+            {
+                distance = raster.exact_distance(ix, iy, self.world_point(gx, gy));
+            }
             if distance < geometry.road_limit {
                 Material::Road
             } else if distance < geometry.border_limit {
@@ -539,13 +607,18 @@ impl View<'_> {
         }
     }
 
+    /// World point (metres) of a raster point in fixed point.
+    #[inline(always)]
+    fn world_point(&self, gx: Fixed, gy: Fixed) -> [f64; 2] {
+        let origin = self.renderer.raster.origin;
+        let metres = |g: Fixed| g as f64 / FIXED_ONE * f64::from(CELL);
+        [origin[0] + metres(gx), origin[1] + metres(gy)]
+    }
+
     /// Start or finish paint at a road point: a red and white checker.
     #[inline(always)]
     fn paint(&self, gx: Fixed, gy: Fixed) -> Option<[u8; 4]> {
-        let raster = &self.renderer.raster;
-        let to_metres = |g: Fixed| (g as f64 / FIXED_ONE * f64::from(CELL)) as f32;
-        let x = raster.origin[0] as f32 + to_metres(gx);
-        let y = raster.origin[1] as f32 + to_metres(gy);
+        let [x, y] = self.world_point(gx, gy).map(|v| v as f32);
         for paint in &self.renderer.paints {
             let (dx, dy) = (x - paint.centre[0], y - paint.centre[1]);
             let along = dx * paint.tangent[0] + dy * paint.tangent[1];
@@ -556,6 +629,46 @@ impl View<'_> {
             }
         }
         None
+    }
+}
+
+impl capture::Pixels for View<'_> {
+    fn width(&self) -> usize {
+        self.renderer.width
+    }
+
+    fn height(&self) -> usize {
+        self.renderer.height
+    }
+
+    #[inline]
+    fn rgb(&self, row: usize, column: usize) -> [u8; 3] {
+        let [r, g, b, _] = self.pixel(row, column);
+        [r, g, b]
+    }
+}
+
+impl View<'_> {
+    /// The ground truth behind a pixel: whether the exact ground point it shows (no raster,
+    /// the track's own centreline) is past the road edge this row draws. `None` for sky and
+    /// for ground past the draw distance.
+    pub fn shows_past_road_edge(&self, track: &Track, row: usize, column: usize) -> Option<bool> {
+        let renderer = self.renderer;
+        let geometry = &renderer.rows[row];
+        let ahead = geometry.ahead? * f64::from(CELL);
+        let lateral = (column as f64 + 0.5 - renderer.width as f64 / 2.0)
+            * geometry.lateral_per_column
+            * f64::from(CELL);
+        let eye = [
+            renderer.raster.origin[0] + self.eye[0] * f64::from(CELL),
+            renderer.raster.origin[1] + self.eye[1] * f64::from(CELL),
+        ];
+        let point = [
+            eye[0] + ahead * self.forward[0] + lateral * self.right[0],
+            eye[1] + ahead * self.forward[1] + lateral * self.right[1],
+        ];
+        let distance = track.project(point).lateral.abs();
+        Some(distance * f64::from(UNITS_PER_METRE) >= f64::from(geometry.road_limit))
     }
 }
 
