@@ -8,6 +8,21 @@ use std::time::{Duration, Instant};
 use reward::Telemetry;
 use reward::telemetry::FRAME_BYTES;
 
+/// Tests that open windows on the shared X display take turns, so that none covers another's.
+static DISPLAY: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn take_display() -> Option<std::sync::MutexGuard<'static, ()>> {
+    if std::env::var_os("DISPLAY").is_none() {
+        eprintln!("skipped: no DISPLAY (./x test starts Xvfb and openbox)");
+        return None;
+    }
+    Some(
+        DISPLAY
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner()),
+    )
+}
+
 /// A child process killed (by PID) and reaped when the test ends, pass or fail.
 struct Running(Child);
 
@@ -129,10 +144,9 @@ fn unknown_track_and_bad_size_are_clear_errors() {
 
 #[test]
 fn window_titled_rtrl_sim_opens_on_the_x_display() {
-    if std::env::var_os("DISPLAY").is_none() {
-        eprintln!("skipped: no DISPLAY (./x test starts Xvfb and openbox)");
+    let Some(_display) = take_display() else {
         return;
-    }
+    };
     let (_sim, address) = start_sim(&["--autopilot", "--track", "oval", "--size", "256x128"]);
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
@@ -190,10 +204,9 @@ fn newest_frame(stream: &mut TcpStream) -> Telemetry {
 
 #[test]
 fn window_reads_the_arrow_keys_and_backspace_respawns() {
-    if std::env::var_os("DISPLAY").is_none() {
-        eprintln!("skipped: no DISPLAY (./x test starts Xvfb and openbox)");
+    let Some(_display) = take_display() else {
         return;
-    }
+    };
     let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
     let deadline = Instant::now() + Duration::from_secs(10);
     let window = loop {
@@ -236,5 +249,72 @@ fn window_reads_the_arrow_keys_and_backspace_respawns() {
         (respawned.speed, respawned.distance),
         (0.0, 0.0),
         "{respawned:?}"
+    );
+}
+
+#[test]
+fn captured_sim_window_gives_the_renderers_lidar_for_the_same_car_state() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    use capture::{CaptureMethod, Lidar, LidarConfig, WindowCapture};
+    use tracks::render::{Appearance, Camera, Raster, Renderer};
+    // No autopilot and no keys: the car stands on the start line.
+    let (_sim, _address) = start_sim(&["--track", "oval", "--no-hud"]);
+    let track = std::sync::Arc::new(tracks::Track::find("oval").unwrap());
+    let world = tracks::World::new(track.clone(), tracks::CarParams::default());
+    let raster = std::sync::Arc::new(Raster::new(&track));
+    let renderer = Renderer::new(
+        &track,
+        raster,
+        958,
+        488,
+        Camera::default(),
+        Appearance::default(),
+    );
+    let mut rendered = vec![0; 4 * 958 * 488];
+    renderer.render(world.pose(), &mut rendered);
+    let lidar = Lidar::new(LidarConfig::default(), 958, 488).unwrap();
+    let mut expected = [0.0; 19];
+    lidar.scan_rgba(&rendered, 958, 488, &mut expected).unwrap();
+
+    let deadline = Instant::now() + Duration::from_secs(10);
+    for method in [CaptureMethod::Shm, CaptureMethod::Xcap] {
+        let mut window = loop {
+            match WindowCapture::open("rtrl-sim", Some((958, 488)), method) {
+                Ok(window) => break window,
+                Err(e) if Instant::now() < deadline => {
+                    eprintln!("waiting for the window: {e}");
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+                Err(e) => panic!("{e}"),
+            }
+        };
+        // A frame or two after mapping can still be blank; the sim draws every 10 ms.
+        std::thread::sleep(Duration::from_millis(300));
+        let frame = window.capture().unwrap();
+        let mut seen = [0.0; 19];
+        lidar.scan_rgba(frame.rgba(), 958, 488, &mut seen).unwrap();
+        assert_eq!(seen, expected, "{method:?}");
+        assert_eq!(
+            frame.rgba(),
+            &rendered[..],
+            "{method:?}: the window shows the rendered frame"
+        );
+    }
+}
+
+#[test]
+fn missing_window_lists_the_open_ones() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let err = capture::WindowCapture::open("Trackmania", None, capture::CaptureMethod::Auto)
+        .err()
+        .expect("no TrackMania here")
+        .to_string();
+    assert!(
+        err.starts_with("no window titled `Trackmania`; open windows:"),
+        "{err}"
     );
 }

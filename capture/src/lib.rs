@@ -1,9 +1,56 @@
 //! Frames: everything that turns the game's picture into what the policy sees.
 //!
-//! This crate owns the [`Frame`] type (RGBA pixels and the instant they were captured) and, as
-//! the observation pipeline lands, window capture, recorded sequences, the pixel lidar and frame
-//! stacks (DESIGN.md §5). It links no libtorch and type-checks for Windows.
+//! The [`Frame`] type (RGBA pixels and the instant they were captured), sources of frames
+//! (window capture, recorded sequences), the pixel lidar and the grey frame stack
+//! (DESIGN.md §5). It links no libtorch and type-checks for Windows.
 
 mod frame;
+pub mod lidar;
+pub mod sequence;
+pub mod stack;
+pub mod window;
+#[cfg(target_os = "linux")]
+mod x11_shm;
 
 pub use frame::{Frame, FrameError};
+pub use lidar::{Lidar, LidarConfig, LidarHistory};
+pub use sequence::{Sequence, SequenceWriter};
+pub use stack::{FrameStack, GreyResizer};
+pub use window::{CaptureMethod, WindowCapture, WindowError};
+
+/// Where frames come from: a live window, a recorded sequence.
+pub trait FrameSource {
+    type Error: std::error::Error + Send + Sync + 'static;
+
+    /// Width and height of every frame it gives.
+    fn size(&self) -> (u32, u32);
+
+    /// The next frame, or `None` once the source has no more (a sequence's end).
+    fn next_frame(&mut self) -> Result<Option<Frame>, Self::Error>;
+}
+
+/// Anything that answers "what colour is this pixel": a captured frame, or a renderer that
+/// shades only the pixels it is asked for.
+pub trait Pixels {
+    fn width(&self) -> usize;
+    fn height(&self) -> usize;
+    /// Red, green and blue of the pixel at `row`, `column` (inside the frame).
+    fn rgb(&self, row: usize, column: usize) -> [u8; 3];
+}
+
+impl Pixels for Frame {
+    fn width(&self) -> usize {
+        Frame::width(self) as usize
+    }
+
+    fn height(&self) -> usize {
+        Frame::height(self) as usize
+    }
+
+    #[inline]
+    fn rgb(&self, row: usize, column: usize) -> [u8; 3] {
+        let at = 4 * (row * Frame::width(self) as usize + column);
+        let rgba = self.rgba();
+        [rgba[at], rgba[at + 1], rgba[at + 2]]
+    }
+}
