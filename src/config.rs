@@ -5,6 +5,7 @@ use std::path::Path;
 
 use agent::device::DeviceChoice;
 use anyhow::Context;
+use capture::{LidarConfig, StackConfig};
 use serde::{Deserialize, Serialize};
 
 /// Every setting rtrl reads, with its default.
@@ -15,6 +16,10 @@ pub struct Config {
     pub seed: u64,
     /// Where tensors live: `auto` (CUDA when available), `cpu`, `cuda` or `cuda:N`.
     pub device: DeviceChoice,
+    /// The pixel lidar (DESIGN.md §5).
+    pub lidar: LidarConfig,
+    /// The image pipeline's frame stack.
+    pub images: StackConfig,
 }
 
 impl Config {
@@ -45,10 +50,13 @@ mod tests {
 
     #[test]
     fn printed_config_reads_back() {
-        let config = Config {
+        let mut config = Config {
             seed: 42,
             device: DeviceChoice::Cuda(1),
+            ..Config::default()
         };
+        config.lidar.beams = 7;
+        config.images.side = 32;
         assert_eq!(Config::parse(&config.to_toml()).unwrap(), config);
     }
 
@@ -58,6 +66,15 @@ mod tests {
         let text = format!("{err:#}");
         assert!(text.contains("unknown field `sed`"), "{text}");
         assert!(text.contains("line 2"), "{text}");
+    }
+
+    #[test]
+    fn unknown_nested_key_is_named() {
+        let err = Config::parse("[lidar]\nbeam = 3\n").unwrap_err();
+        assert!(
+            format!("{err:#}").contains("unknown field `beam`"),
+            "{err:#}"
+        );
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! `rtrl`: the command line. Wiring only: every capability lives in a workspace crate.
 
 mod config;
+mod observe;
 mod sim;
 
 use std::path::PathBuf;
@@ -45,6 +46,12 @@ enum Command {
     Config,
     /// Play or host the synthetic game: a real-time `rtrl-sim` window and its telemetry server.
     Sim(sim::SimArgs),
+    /// The lidar of one PNG frame (values and a picture), or of a live window, continuously.
+    Check(observe::CheckArgs),
+    /// The observation pipeline over a recorded sequence: lidar, stack and each stage's time.
+    Replay(observe::ReplayArgs),
+    /// Record a window into a sequence folder (PNG frames + frames.jsonl).
+    Capture(observe::CaptureArgs),
 }
 
 /// Full-batch Adam steps of the libtorch learning check.
@@ -78,6 +85,9 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Config => print!("{}", config.to_toml()),
         Command::Sim(args) => sim::run(args)?,
+        Command::Check(args) => observe::check(args, &config)?,
+        Command::Replay(args) => observe::replay(args, &config)?,
+        Command::Capture(args) => observe::capture(args)?,
     }
     Ok(())
 }

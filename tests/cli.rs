@@ -47,7 +47,12 @@ fn config_file_and_flags_combine() {
         "config",
     ]);
     assert!(out.status.success(), "{}", text(&out.stderr));
-    assert_eq!(text(&out.stdout), "seed = 9\ndevice = \"cpu\"\n");
+    let printed = text(&out.stdout);
+    assert!(
+        printed.starts_with("seed = 9\ndevice = \"cpu\"\n"),
+        "{printed}"
+    );
+    assert!(printed.contains("[lidar]\nbeams = 19\n"), "{printed}");
 }
 
 #[test]
@@ -68,4 +73,67 @@ fn missing_config_file_is_named() {
     let out = rtrl(&["--config", "/nonexistent/rtrl.toml", "config"]);
     assert!(!out.status.success());
     assert!(text(&out.stderr).contains("cannot read config file /nonexistent/rtrl.toml"));
+}
+
+fn data(path: &str) -> String {
+    format!("{}/tests/data/{path}", env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn check_frame_prints_the_lidar_as_json_and_draws_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let picture = dir.path().join("lidar.png");
+    let out = rtrl(&[
+        "check",
+        "--frame",
+        &data("sim-classic/000003.png"),
+        "--json",
+        "--out",
+        picture.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let lidar = report["lidar"].as_array().unwrap();
+    assert_eq!(lidar.len(), 19);
+    assert!(
+        lidar
+            .iter()
+            .all(|d| (20.0..=500.0).contains(&d.as_f64().unwrap())),
+        "{report}"
+    );
+    assert_eq!(
+        (report["width"].as_u64(), report["height"].as_u64()),
+        (Some(958), Some(488))
+    );
+    assert!(std::fs::metadata(&picture).unwrap().len() > 10_000);
+}
+
+#[test]
+fn check_frame_with_a_bad_png_names_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.png");
+    std::fs::write(&bad, b"nope").unwrap();
+    let out = rtrl(&["check", "--frame", bad.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("bad.png"),
+        "{}",
+        text(&out.stderr)
+    );
+}
+
+#[test]
+fn replay_reports_every_frame_and_the_stage_timings() {
+    let out = rtrl(&["replay", &data("sim-classic"), "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let lines: Vec<serde_json::Value> = text(&out.stdout)
+        .lines()
+        .map(|line| serde_json::from_str(line).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 7, "6 frames and a summary");
+    assert_eq!(lines[5]["index"], 5);
+    assert_eq!(lines[5]["stack_means"].as_array().unwrap().len(), 4);
+    assert!(lines[6]["median_lidar_us"].as_f64().unwrap() > 0.0);
+    let out = rtrl(&["replay", "/nonexistent"]);
+    assert!(text(&out.stderr).contains("/nonexistent is not a recorded sequence"));
 }

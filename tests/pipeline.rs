@@ -64,3 +64,43 @@ fn lidar_matches_the_renderers_ground_truth_within_a_pixel_on_200_frames() {
     }
     assert!(frames >= 200, "{frames} frames");
 }
+
+/// The committed sequence (captured from the `rtrl sim` window) through the pipeline gives the
+/// stored lidar of every frame and the stored stack after the last.
+#[test]
+fn committed_sequence_gives_the_stored_lidar_and_stack() {
+    use capture::{Frame, FrameSource, FrameStack, Sequence};
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(data.join("sim-classic-expected.json")).unwrap(),
+    )
+    .unwrap();
+    let sequence = Sequence::open(&data.join("sim-classic")).unwrap();
+    assert_eq!(sequence.len(), 6);
+    let lidar = Lidar::new(LidarConfig::default(), 958, 488).unwrap();
+    let mut stack = FrameStack::new(958, 488, 64, 4);
+    let mut source = sequence.into_source();
+    let mut scan = vec![0.0f32; 19];
+    let mut index = 0;
+    while let Some(frame) = source.next_frame().unwrap() {
+        lidar.scan_rgba(frame.rgba(), 958, 488, &mut scan).unwrap();
+        let stored: Vec<f32> = serde_json::from_value(expected["lidar"][index].clone()).unwrap();
+        assert_eq!(scan, stored, "frame {index}");
+        if index == 0 {
+            stack.reset(&frame);
+        } else {
+            stack.push(&frame);
+        }
+        index += 1;
+    }
+    let picture = Frame::load_png(&data.join("sim-classic-stack.png")).unwrap();
+    let (rgba, width, height) = capture::picture::stack_picture(&stack, 1);
+    assert_eq!(
+        (width as u32, height as u32),
+        (picture.width(), picture.height())
+    );
+    assert!(
+        rgba == picture.rgba(),
+        "the stack differs from sim-classic-stack.png"
+    );
+}

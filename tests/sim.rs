@@ -318,3 +318,51 @@ fn missing_window_lists_the_open_ones() {
         "{err}"
     );
 }
+
+#[test]
+fn capture_records_the_live_sim_window_into_a_sequence() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, _address) = start_sim(&["--autopilot", "--track", "oval"]);
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("live");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let out = loop {
+        let out = rtrl(&[
+            "capture",
+            "--window",
+            "rtrl-sim",
+            "--out",
+            out_dir.to_str().unwrap(),
+            "--seconds",
+            "1",
+            "--fps",
+            "10",
+        ]);
+        if out.status.success() || Instant::now() > deadline {
+            break out;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let sequence = capture::Sequence::open(&out_dir).unwrap();
+    assert!(
+        (8..=11).contains(&sequence.len()),
+        "{} frames",
+        sequence.len()
+    );
+    assert_eq!((sequence.meta().width, sequence.meta().height), (958, 488));
+    let times: Vec<f64> = sequence.records().iter().map(|r| r.time).collect();
+    assert!(times.windows(2).all(|w| w[1] > w[0]), "{times:?}");
+    let first = sequence.frame(0).unwrap();
+    let last = sequence.frame(sequence.len() - 1).unwrap();
+    assert!(
+        first.rgba() != last.rgba(),
+        "the car moved between the first and last frame"
+    );
+}

@@ -6,6 +6,7 @@
 
 mod frame;
 pub mod lidar;
+pub mod picture;
 pub mod sequence;
 pub mod stack;
 pub mod window;
@@ -15,7 +16,7 @@ mod x11_shm;
 pub use frame::{Frame, FrameError};
 pub use lidar::{Lidar, LidarConfig, LidarHistory};
 pub use sequence::{Sequence, SequenceWriter};
-pub use stack::{FrameStack, GreyResizer};
+pub use stack::{FrameStack, GreyResizer, StackConfig};
 pub use window::{CaptureMethod, WindowCapture, WindowError};
 
 /// Where frames come from: a live window, a recorded sequence.

@@ -22,6 +22,8 @@ pub struct LidarConfig {
     pub start_distance: f64,
     /// A pixel stops a beam when all three channels are below this.
     pub black_threshold: u8,
+    /// Scans kept in the observation's history.
+    pub history: usize,
 }
 
 impl Default for LidarConfig {
@@ -34,6 +36,7 @@ impl Default for LidarConfig {
             origin_column: 0.5,
             start_distance: 20.0,
             black_threshold: 55,
+            history: 4,
         }
     }
 }

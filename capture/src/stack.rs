@@ -9,6 +9,22 @@ pub fn grey([r, g, b]: [u8; 3]) -> u8 {
     ((77 * u32::from(r) + 150 * u32::from(g) + 29 * u32::from(b) + 128) >> 8) as u8
 }
 
+/// Size and depth of the image pipeline's stack.
+#[derive(Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StackConfig {
+    /// Side of each grey image, pixels.
+    pub side: usize,
+    /// Images in the stack.
+    pub depth: usize,
+}
+
+impl Default for StackConfig {
+    fn default() -> Self {
+        Self { side: 64, depth: 4 }
+    }
+}
+
 /// Area-averaging resize from one frame size to a `side`×`side` grey image, with the source
 /// rows and columns of every output pixel worked out once.
 #[derive(Clone, Debug)]
@@ -78,6 +94,10 @@ pub struct FrameStack {
 }
 
 impl FrameStack {
+    pub fn from_config(width: usize, height: usize, config: &StackConfig) -> Self {
+        Self::new(width, height, config.side, config.depth)
+    }
+
     /// A stack of `depth` images of `side`×`side` from `width`×`height` frames.
     pub fn new(width: usize, height: usize, side: usize, depth: usize) -> Self {
         Self {
