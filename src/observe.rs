@@ -10,6 +10,7 @@ use capture::picture::{draw_lidar, stack_picture};
 use capture::sequence::SequenceWriter;
 use capture::{CaptureMethod, Frame, FrameSource, FrameStack, Lidar, Sequence, WindowCapture};
 use clap::Args;
+use reward::TelemetryClient;
 use serde_json::json;
 
 use crate::config::Config;
@@ -37,6 +38,9 @@ pub struct CheckArgs {
     /// With --live: stop after N frames (default: until Ctrl-C).
     #[arg(long)]
     frames: Option<usize>,
+    /// With --live: the telemetry feed the speed comes from.
+    #[arg(long, default_value = "127.0.0.1:9000")]
+    telemetry: String,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -157,6 +161,10 @@ fn check_live(args: &CheckArgs, config: &Config) -> anyhow::Result<()> {
         args.every,
         out.display()
     );
+    let telemetry = TelemetryClient::connect(&args.telemetry)?;
+    if let Err(e) = telemetry.wait_newer(0, Duration::from_secs(2)) {
+        tracing::warn!("{e}; carrying on without speed");
+    }
     let stop = stop_on_ctrl_c()?;
     let mut scan = vec![0.0; lidar.beam_count()];
     let (mut capture_us, mut lidar_us) = (Vec::new(), Vec::new());
@@ -168,14 +176,22 @@ fn check_live(args: &CheckArgs, config: &Config) -> anyhow::Result<()> {
         let started = Instant::now();
         lidar.scan_rgba(frame.rgba(), width, height, &mut scan)?;
         lidar_us.push(micros(started));
+        let latest = telemetry.latest();
+        let speed = latest.map(|r| r.telemetry.speed);
+        let age_ms = latest.map(|r| r.age().as_secs_f64() * 1e3);
         if args.json {
             println!(
                 "{}",
-                json!({"frame": index, "lidar": scan, "capture_us": capture_us[index], "lidar_us": lidar_us[index]})
+                json!({"frame": index, "lidar": scan, "speed": speed, "telemetry_age_ms": age_ms,
+                       "capture_us": capture_us[index], "lidar_us": lidar_us[index]})
             );
         } else {
+            let speed = match (speed, age_ms) {
+                (Some(speed), Some(age)) => format!("{speed:.1} km/h ({age:.0} ms old)"),
+                _ => "no telemetry".to_owned(),
+            };
             println!(
-                "frame {index}: lidar {scan:?} | capture {:.2} ms, lidar {:.1} µs",
+                "frame {index}: lidar {scan:?} | speed {speed} | capture {:.2} ms, lidar {:.1} µs",
                 capture_us[index] / 1e3,
                 lidar_us[index]
             );

@@ -366,3 +366,55 @@ fn capture_records_the_live_sim_window_into_a_sequence() {
         "the car moved between the first and last frame"
     );
 }
+
+#[test]
+fn check_live_prints_lidar_speed_and_timings_of_the_sim_window() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, address) = start_sim(&["--autopilot", "--track", "oval"]);
+    let dir = tempfile::tempdir().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let out = loop {
+        let out = rtrl(&[
+            "check",
+            "--live",
+            "--window",
+            "rtrl-sim",
+            "--telemetry",
+            &address,
+            "--frames",
+            "30",
+            "--every",
+            "10",
+            "--json",
+            "--out",
+            dir.path().to_str().unwrap(),
+        ]);
+        if out.status.success() || Instant::now() > deadline {
+            break out;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let frames: Vec<serde_json::Value> = text
+        .lines()
+        .filter(|line| line.starts_with('{'))
+        .map(|line| serde_json::from_str(line).unwrap())
+        .collect();
+    assert_eq!(frames.len(), 30);
+    let last = &frames[29];
+    assert_eq!(last["lidar"].as_array().unwrap().len(), 19);
+    assert!(
+        last["speed"].as_f64().unwrap() > 0.0,
+        "the autopilot drives: {last}"
+    );
+    assert!(last["capture_us"].as_f64().unwrap() > 0.0);
+    let pictures = std::fs::read_dir(dir.path()).unwrap().count();
+    assert_eq!(pictures, 3, "a picture every 10 frames");
+}

@@ -4,6 +4,8 @@
 //! records and resamples demonstration laps, and turns progress along such a lap into a reward
 //! with the episode-end rules. It links no libtorch and type-checks for Windows.
 
+pub mod client;
 pub mod telemetry;
 
+pub use client::{Received, TelemetryClient, TelemetryError};
 pub use telemetry::Telemetry;

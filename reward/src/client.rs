@@ -1,0 +1,276 @@
+//! The telemetry client: reads the game plugin's feed (DESIGN.md §6) on a thread of its own,
+//! frames it on exactly 44 bytes whatever the TCP segmentation, keeps only the newest frame
+//! with a sequence number and its arrival time, reconnects with backoff when the feed drops,
+//! and says clearly when nothing fresh arrives instead of hanging.
+
+use std::io::{ErrorKind, Read};
+use std::net::{TcpStream, ToSocketAddrs};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crate::telemetry::{FRAME_BYTES, Telemetry};
+
+/// How long a read waits before the thread looks at its stop flag.
+const READ_POLL: Duration = Duration::from_millis(100);
+const FIRST_BACKOFF: Duration = Duration::from_millis(50);
+const MAX_BACKOFF: Duration = Duration::from_secs(2);
+
+#[derive(Debug, thiserror::Error)]
+pub enum TelemetryError {
+    #[error(
+        "no fresh telemetry from {address} for {seconds:.1} s — is the plugin loaded and the game on a map? ({state})"
+    )]
+    Silent {
+        address: String,
+        seconds: f64,
+        state: String,
+    },
+    #[error("bad telemetry address `{0}`: {1}")]
+    Address(String, String),
+}
+
+/// One frame as received.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Received {
+    pub telemetry: Telemetry,
+    /// 1 for the first frame this client received, then one more per frame (across
+    /// reconnections).
+    pub sequence: u64,
+    pub received_at: Instant,
+}
+
+impl Received {
+    /// How long ago the frame arrived.
+    pub fn age(&self) -> Duration {
+        self.received_at.elapsed()
+    }
+}
+
+#[derive(Default)]
+struct Shared {
+    latest: Mutex<Option<Received>>,
+    arrived: Condvar,
+    connected: AtomicBool,
+    connections: std::sync::atomic::AtomicU64,
+}
+
+/// A connection to the telemetry feed, kept up until dropped.
+pub struct TelemetryClient {
+    address: String,
+    shared: Arc<Shared>,
+    stop: Arc<AtomicBool>,
+    reader: Option<JoinHandle<()>>,
+}
+
+impl TelemetryClient {
+    /// Starts reading from `address` (`127.0.0.1:9000` for the game's plugin). Returns at
+    /// once; the connection is made (and remade) in the background.
+    pub fn connect(address: &str) -> Result<Self, TelemetryError> {
+        let resolved = address
+            .to_socket_addrs()
+            .map_err(|e| TelemetryError::Address(address.to_owned(), e.to_string()))?
+            .next()
+            .ok_or_else(|| {
+                TelemetryError::Address(address.to_owned(), "resolves to nothing".into())
+            })?;
+        let shared = Arc::new(Shared::default());
+        let stop = Arc::new(AtomicBool::new(false));
+        let reader = {
+            let (shared, stop) = (shared.clone(), stop.clone());
+            std::thread::Builder::new()
+                .name("telemetry".into())
+                .spawn(move || read_forever(resolved, &shared, &stop))
+                .expect("spawn the telemetry reader")
+        };
+        Ok(Self {
+            address: address.to_owned(),
+            shared,
+            stop,
+            reader: Some(reader),
+        })
+    }
+
+    /// The newest frame so far, if any.
+    pub fn latest(&self) -> Option<Received> {
+        *self.shared.latest.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Times the feed was (re)connected.
+    pub fn connections(&self) -> u64 {
+        self.shared.connections.load(Ordering::Relaxed)
+    }
+
+    /// The first frame newer than `sequence` (0: any frame), waiting at most `timeout`.
+    pub fn wait_newer(&self, sequence: u64, timeout: Duration) -> Result<Received, TelemetryError> {
+        let started = Instant::now();
+        let guard = self.shared.latest.lock().unwrap_or_else(|e| e.into_inner());
+        let (guard, _) = self
+            .shared
+            .arrived
+            .wait_timeout_while(guard, timeout, |latest| {
+                latest.is_none_or(|r| r.sequence <= sequence)
+            })
+            .unwrap_or_else(|e| e.into_inner());
+        match *guard {
+            Some(received) if received.sequence > sequence => Ok(received),
+            _ => Err(TelemetryError::Silent {
+                address: self.address.clone(),
+                seconds: started.elapsed().as_secs_f64(),
+                state: if self.shared.connected.load(Ordering::Relaxed) {
+                    "connected, but no frames".into()
+                } else {
+                    "cannot connect".into()
+                },
+            }),
+        }
+    }
+}
+
+impl Drop for TelemetryClient {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(reader) = self.reader.take() {
+            let _ = reader.join();
+        }
+    }
+}
+
+fn read_forever(address: std::net::SocketAddr, shared: &Shared, stop: &AtomicBool) {
+    let mut backoff = FIRST_BACKOFF;
+    let mut sequence = 0;
+    while !stop.load(Ordering::Relaxed) {
+        match TcpStream::connect_timeout(&address, Duration::from_secs(1)) {
+            Ok(stream) => {
+                shared.connected.store(true, Ordering::Relaxed);
+                shared.connections.fetch_add(1, Ordering::Relaxed);
+                tracing::info!(%address, "telemetry connected");
+                backoff = FIRST_BACKOFF;
+                read_frames(stream, shared, stop, &mut sequence);
+                shared.connected.store(false, Ordering::Relaxed);
+                tracing::warn!(%address, "telemetry connection lost; reconnecting");
+            }
+            Err(e) => tracing::debug!(%address, "telemetry connect failed: {e}"),
+        }
+        let until = Instant::now() + backoff;
+        while Instant::now() < until && !stop.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        backoff = (backoff * 2).min(MAX_BACKOFF);
+    }
+}
+
+/// Reads until the connection ends or `stop`; publishes the newest whole frame of each read.
+fn read_frames(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool, sequence: &mut u64) {
+    if stream.set_read_timeout(Some(READ_POLL)).is_err() {
+        return;
+    }
+    let mut buffer = [0u8; 64 * FRAME_BYTES];
+    // Bytes of a frame not yet complete, carried to the next read.
+    let mut pending = 0;
+    while !stop.load(Ordering::Relaxed) {
+        let read = match stream.read(&mut buffer[pending..]) {
+            Ok(0) => return,
+            Ok(read) => read,
+            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => continue,
+            Err(_) => return,
+        };
+        let received_at = Instant::now();
+        let filled = pending + read;
+        let whole = filled / FRAME_BYTES;
+        if whole > 0 {
+            let newest: &[u8; FRAME_BYTES] = buffer[(whole - 1) * FRAME_BYTES..whole * FRAME_BYTES]
+                .try_into()
+                .expect("one frame");
+            *sequence += whole as u64;
+            let received = Received {
+                telemetry: Telemetry::from_le_bytes(newest),
+                sequence: *sequence,
+                received_at,
+            };
+            *shared.latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(received);
+            shared.arrived.notify_all();
+        }
+        pending = filled - whole * FRAME_BYTES;
+        buffer.copy_within(whole * FRAME_BYTES..filled, 0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::io::Write;
+    use std::net::TcpListener;
+
+    use super::*;
+
+    fn frame(x: f32) -> [u8; FRAME_BYTES] {
+        Telemetry {
+            x,
+            speed: 2.0 * x,
+            ..Telemetry::default()
+        }
+        .to_le_bytes()
+    }
+
+    #[test]
+    fn frames_split_anyhow_by_tcp_arrive_whole_and_newest() {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let client = TelemetryClient::connect(&listener.local_addr().unwrap().to_string()).unwrap();
+        let (mut server, _) = listener.accept().unwrap();
+        server.set_nodelay(true).unwrap();
+        // Three frames cut at odd places: 10, 50, 5, then the rest.
+        let bytes: Vec<u8> = [frame(1.0), frame(2.0), frame(3.0)].concat();
+        let mut last = 0;
+        for cut in [10, 60, 65, bytes.len()] {
+            server.write_all(&bytes[last..cut]).unwrap();
+            last = cut;
+            std::thread::sleep(Duration::from_millis(30));
+        }
+        let received = client.wait_newer(2, Duration::from_secs(5)).unwrap();
+        assert_eq!(received.sequence, 3);
+        assert_eq!((received.telemetry.x, received.telemetry.speed), (3.0, 6.0));
+        assert!(received.age() < Duration::from_secs(5));
+    }
+
+    #[test]
+    fn a_dropped_feed_is_reconnected() {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let client = TelemetryClient::connect(&listener.local_addr().unwrap().to_string()).unwrap();
+        let (mut first, _) = listener.accept().unwrap();
+        first.write_all(&frame(1.0)).unwrap();
+        let one = client.wait_newer(0, Duration::from_secs(5)).unwrap();
+        drop(first);
+        let (mut second, _) = listener.accept().unwrap();
+        second.write_all(&frame(7.0)).unwrap();
+        let two = client
+            .wait_newer(one.sequence, Duration::from_secs(5))
+            .unwrap();
+        assert_eq!(two.telemetry.x, 7.0);
+        assert_eq!(client.connections(), 2);
+    }
+
+    #[test]
+    fn a_silent_feed_is_a_clear_error_not_a_hang() {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let address = listener.local_addr().unwrap().to_string();
+        let client = TelemetryClient::connect(&address).unwrap();
+        let (_quiet, _) = listener.accept().unwrap();
+        let err = client
+            .wait_newer(0, Duration::from_millis(300))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("is the plugin loaded and the game on a map?"),
+            "{err}"
+        );
+        assert!(err.contains("connected, but no frames"), "{err}");
+        drop(listener);
+        let nobody = TelemetryClient::connect("127.0.0.1:1").unwrap();
+        let err = nobody
+            .wait_newer(0, Duration::from_millis(200))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("cannot connect"), "{err}");
+    }
+}
