@@ -137,3 +137,32 @@ fn replay_reports_every_frame_and_the_stage_timings() {
     let out = rtrl(&["replay", "/nonexistent"]);
     assert!(text(&out.stderr).contains("/nonexistent is not a recorded sequence"));
 }
+
+#[test]
+fn live_capture_on_wayland_or_without_x_says_why() {
+    let out = Command::new(env!("CARGO_BIN_EXE_rtrl"))
+        .args(["check", "--live", "--frames", "1"])
+        .env("WAYLAND_DISPLAY", "wayland-0")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("Wayland session"),
+        "{}",
+        text(&out.stderr)
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_rtrl"))
+        .args(["capture", "--out", "/tmp/never-written", "--seconds", "1"])
+        .env_remove("WAYLAND_DISPLAY")
+        .env_remove("XDG_SESSION_TYPE")
+        .env_remove("DISPLAY")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("no X display"),
+        "{}",
+        text(&out.stderr)
+    );
+    assert!(!std::path::Path::new("/tmp/never-written").exists());
+}

@@ -418,3 +418,29 @@ fn check_live_prints_lidar_speed_and_timings_of_the_sim_window() {
     let pictures = std::fs::read_dir(dir.path()).unwrap().count();
     assert_eq!(pictures, 3, "a picture every 10 frames");
 }
+
+#[test]
+fn window_of_the_wrong_size_is_refused_with_both_sizes() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, _address) = start_sim(&["--track", "oval", "--size", "256x128"]);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let err = loop {
+        match capture::WindowCapture::open(
+            "rtrl-sim",
+            Some((958, 488)),
+            capture::CaptureMethod::Auto,
+        ) {
+            Err(capture::WindowError::NotFound { .. }) if Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e) => break e.to_string(),
+            Ok(_) => panic!("a 256×128 window passed for 958×488"),
+        }
+    };
+    assert!(
+        err.contains("is 256×128, the pipeline expects 958×488"),
+        "{err}"
+    );
+}

@@ -216,8 +216,7 @@ impl WindowCapture {
         }
     }
 
-    /// Grabs one frame into `frame`'s buffer when it has the window's size (no allocation on
-    /// the fast path), else into a new frame.
+    /// Grabs one frame, stamped with the instant the pixels arrived.
     pub fn capture(&mut self) -> Result<Frame, WindowError> {
         match &mut self.backend {
             Backend::Xcap(window) => {
