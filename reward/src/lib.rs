@@ -5,7 +5,11 @@
 //! with the episode-end rules. It links no libtorch and type-checks for Windows.
 
 pub mod client;
+pub mod path;
+pub mod progress;
 pub mod telemetry;
 
 pub use client::{Received, TelemetryClient, TelemetryError};
+pub use path::{DemoPath, PathError};
+pub use progress::{EpisodeEnd, ProgressReward, RewardBreakdown, RewardConfig};
 pub use telemetry::Telemetry;

@@ -39,7 +39,8 @@ impl Autopilot {
         let alpha = (ty - y).atan2(tx - x) - state.heading;
         let kappa = 2.0 * alpha.sin() / lookahead;
         let wheel_angle = (car.wheelbase * kappa).atan();
-        let steer = wheel_angle / car.steer_limit(speed);
+        // Steer input is right-positive; a left (positive) wheel angle is a negative input.
+        let steer = -wheel_angle / car.steer_limit(speed);
 
         // Speed: the profile a little ahead (reaction time; off the standing start), at pace.
         let target = self.pace * self.profile.speed_at(world.progress() + 2.0 + 0.25 * speed);

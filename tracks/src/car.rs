@@ -90,7 +90,7 @@ pub struct CarState {
     pub heading: f64,
     /// Signed speed along the heading, m/s (negative in reverse).
     pub speed: f64,
-    /// Current front-wheel angle (positive turns left).
+    /// Current front-wheel angle (positive turns left, counter-clockwise).
     pub steer_angle: f64,
     /// Centreline segment the car was last closest to (the search hint).
     pub track_index: usize,
@@ -143,7 +143,8 @@ impl CarState {
     /// Advances the car by `dt` seconds under `action` on `track`.
     pub fn step(&mut self, params: &CarParams, track: &Track, action: Action, dt: f64) {
         // Steering: move the wheels towards the commanded angle at the rate limit.
-        let target = f64::from(action.steer).clamp(-1.0, 1.0) * params.steer_limit(self.speed);
+        // A positive steer input turns right: a negative (clockwise) wheel angle.
+        let target = -f64::from(action.steer).clamp(-1.0, 1.0) * params.steer_limit(self.speed);
         let max_change = params.steer_rate * dt;
         self.steer_angle += (target - self.steer_angle).clamp(-max_change, max_change);
 

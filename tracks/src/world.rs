@@ -258,6 +258,10 @@ mod tests {
         for _ in 0..60 {
             world.advance(Action::new(1.0, 0.0, -1.0), 0.05);
         }
+        assert!(
+            track.project(world.state().position).lateral > 0.0,
+            "left is positive lateral"
+        );
         assert!(world.wall_contacts() > 0);
         let lateral = track.project(world.state().position).lateral;
         assert!(

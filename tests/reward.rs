@@ -1,0 +1,122 @@
+//! The progress reward on telemetry recorded from the synthetic world.
+
+use std::sync::Arc;
+
+use reward::{DemoPath, EpisodeEnd, ProgressReward, RewardConfig, Telemetry};
+use tracks::{Autopilot, CarParams, Track, World};
+
+fn position(t: &Telemetry) -> [f64; 3] {
+    [f64::from(t.x), f64::from(t.y), f64::from(t.z)]
+}
+
+/// The autopilot's lap on `track`: the telemetry of every physics step (for the path) and of
+/// every 50 ms step (what an environment sees).
+fn autopilot_lap(track: &str) -> (Vec<Telemetry>, Vec<Telemetry>) {
+    let mut world = World::new(Arc::new(Track::find(track).unwrap()), CarParams::default());
+    let pilot = Autopilot::new(&world);
+    let (mut dense, mut steps) = (vec![world.telemetry()], vec![]);
+    while world.finish_time().is_none() {
+        let action = pilot.act(&world);
+        for _ in 0..10 {
+            world.physics_step(action);
+            dense.push(world.telemetry());
+        }
+        steps.push(world.telemetry());
+    }
+    (dense, steps)
+}
+
+#[test]
+fn a_clean_lap_earns_the_path_length_over_ten_metres_plus_the_finish() {
+    let (dense, steps) = autopilot_lap("classic");
+    let positions: Vec<_> = dense.iter().map(position).collect();
+    let path = DemoPath::resample(&positions, 0.1, "autopilot").unwrap();
+    let mut reward = ProgressReward::new(&path, RewardConfig::default());
+    let (mut progress, mut finish, mut end) = (0.0, 0.0, None);
+    for telemetry in &steps {
+        let step = reward.step(position(telemetry), telemetry.is_finished());
+        progress += step.progress;
+        finish += step.finish;
+        end = step.end;
+        assert!(
+            step.end.is_none() || telemetry.is_finished(),
+            "ended early: {step:?}"
+        );
+    }
+    assert_eq!(end, Some(EpisodeEnd::Finished));
+    assert_eq!(finish, 100.0);
+    assert!(
+        (progress - path.length / 10.0).abs() < 0.2,
+        "{progress} vs {}",
+        path.length / 10.0
+    );
+}
+
+#[test]
+fn a_crash_and_stall_ends_the_episode_for_lack_of_progress() {
+    let track = Arc::new(Track::find("oval").unwrap());
+    let (dense, _) = autopilot_lap("oval");
+    let path = DemoPath::resample(
+        &dense.iter().map(position).collect::<Vec<_>>(),
+        0.1,
+        "autopilot",
+    )
+    .unwrap();
+    let mut reward = ProgressReward::new(&path, RewardConfig::default());
+    let mut world = World::new(track, CarParams::default());
+    let mut ended = None;
+    for step in 0..400u32 {
+        // 2 s flat out, 1 s flat out steering hard left into the wall, then brake to a stop
+        // and stay there.
+        let action = match step {
+            0..40 => control::Action::new(1.0, 0.0, 0.0),
+            40..60 => control::Action::new(1.0, 0.0, -1.0),
+            _ if world.state().speed > 0.3 => control::Action::new(0.0, 1.0, 0.0),
+            _ => control::Action::default(),
+        };
+        world.advance(action, 0.05);
+        let telemetry = world.telemetry();
+        if let Some(end) = reward.step(position(&telemetry), false).end {
+            ended = Some((step, end));
+            break;
+        }
+    }
+    let (step, end) = ended.expect("the episode ends");
+    assert_eq!(end, EpisodeEnd::NoProgress);
+    assert!(world.wall_contacts() > 0, "it crashed");
+    assert!(world.state().speed.abs() < 0.5, "and stalled");
+    assert!((70..120).contains(&step), "ended at step {step}");
+}
+
+/// A straight along +x with a detour of `depth` metres: at x = 0 the path goes `depth` north,
+/// 5 m east and back south, then on east.
+fn detour(depth: f64) -> DemoPath {
+    let mut corners = vec![[-50.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, depth]];
+    corners.extend([[5.0, 0.0, depth], [5.0, 0.0, 0.0], [50.0, 0.0, 0.0]]);
+    DemoPath::resample(&corners, 0.1, "detour").unwrap()
+}
+
+#[test]
+fn a_cut_is_rewarded_up_to_the_look_ahead_and_not_beyond() {
+    // Cutting the detour: from just before it to just after it. Searching forward, the
+    // distance first grows for about `depth` / 0.1 points: within the look-ahead of 500 the
+    // cut is found, beyond it it is not.
+    for (depth, found) in [(10.0, true), (60.0, false)] {
+        let path = detour(depth);
+        let mut reward = ProgressReward::new(&path, RewardConfig::default());
+        reward.step([-0.5, 0.0, 0.0], false);
+        let before = reward.index();
+        let cut = reward.step([5.5, 0.0, 0.0], false);
+        let skipped = ((2.0 * depth + 5.0) / 0.1) as usize;
+        if found {
+            assert!(cut.index >= before + skipped, "{cut:?}");
+            assert!((cut.progress - (cut.index - before) as f64 / 100.0).abs() < 1e-9);
+        } else {
+            // Only up to the start of the detour (50 m from the path's start, point 500).
+            assert!(
+                cut.index <= 500 && cut.progress < 0.1,
+                "a cut past the look-ahead earns nothing: {cut:?}"
+            );
+        }
+    }
+}
