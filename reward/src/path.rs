@@ -100,7 +100,7 @@ impl DemoPath {
                 demo.format, demo.version
             )));
         }
-        if demo.points.len() < 2 || !(demo.spacing > 0.0) {
+        if demo.points.len() < 2 || demo.spacing.is_nan() || demo.spacing <= 0.0 {
             return Err(invalid(format!(
                 "{} points at spacing {}",
                 demo.points.len(),
