@@ -2,6 +2,7 @@
 
 mod config;
 mod observe;
+mod record;
 mod sim;
 
 use std::path::PathBuf;
@@ -52,6 +53,8 @@ enum Command {
     Replay(observe::ReplayArgs),
     /// Record a window into a sequence folder (PNG frames + frames.jsonl).
     Capture(observe::CaptureArgs),
+    /// Record a demonstration lap (the reward's path) from the telemetry feed or the autopilot.
+    Record(record::RecordArgs),
 }
 
 /// Full-batch Adam steps of the libtorch learning check.
@@ -88,6 +91,7 @@ fn main() -> anyhow::Result<()> {
         Command::Check(args) => observe::check(args, &config)?,
         Command::Replay(args) => observe::replay(args, &config)?,
         Command::Capture(args) => observe::capture(args)?,
+        Command::Record(args) => record::run(args)?,
     }
     Ok(())
 }

@@ -120,3 +120,27 @@ fn a_cut_is_rewarded_up_to_the_look_ahead_and_not_beyond() {
         }
     }
 }
+
+#[test]
+fn committed_paths_follow_their_tracks() {
+    for name in ["classic", "oval", "technical", "long"] {
+        let file = format!(
+            "{}/tracks/paths/{name}.path.json",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let path = DemoPath::load(std::path::Path::new(&file)).unwrap();
+        let track = Track::find(name).unwrap();
+        assert!(
+            (path.length - track.race_length).abs() < 0.01 * track.race_length,
+            "{name}: {}",
+            path.length
+        );
+        for point in path.points.iter().step_by(100) {
+            let lateral = track.project([point[0], point[2]]).lateral;
+            assert!(
+                lateral.abs() < track.half_width - 1.0,
+                "{name}: path point {point:?} off the road"
+            );
+        }
+    }
+}

@@ -444,3 +444,62 @@ fn window_of_the_wrong_size_is_refused_with_both_sizes() {
         "{err}"
     );
 }
+
+#[test]
+fn record_writes_the_resampled_lap_from_a_telemetry_feed() {
+    let (_sim, address) = start_sim(&[
+        "--headless",
+        "--autopilot",
+        "--track",
+        "oval",
+        "--time-scale",
+        "10",
+    ]);
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("oval.path.json");
+    let out = rtrl(&[
+        "record",
+        "--telemetry",
+        &address,
+        "--out",
+        file.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let path = reward::DemoPath::load(&file).unwrap();
+    let race = tracks::Track::find("oval").unwrap().race_length;
+    assert!(
+        (path.length - race).abs() < 0.03 * race,
+        "{} m recorded, race {race} m",
+        path.length
+    );
+    assert_eq!(path.spacing, 0.1);
+    assert_eq!(path.points.len(), (path.length / 0.1) as usize + 1);
+}
+
+#[test]
+fn record_from_a_silent_feed_says_so_and_writes_nothing() {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let address = listener.local_addr().unwrap().to_string();
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("never.path.json");
+    let out = rtrl(&[
+        "record",
+        "--telemetry",
+        &address,
+        "--out",
+        file.to_str().unwrap(),
+        "--silence",
+        "0.5",
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("is the plugin loaded and the game on a map?"),
+        "{stderr}"
+    );
+    assert!(!file.exists());
+}

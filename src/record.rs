@@ -1,0 +1,151 @@
+//! `rtrl record`: a demonstration lap from the telemetry feed (a person driving the game or
+//! `rtrl sim`), or from the synthetic world's autopilot, resampled and written atomically.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use reward::{DemoPath, Telemetry, TelemetryClient};
+use tracks::{Autopilot, CarParams, Track, World};
+
+#[derive(Args, Debug)]
+pub struct RecordArgs {
+    /// The telemetry feed to record from.
+    #[arg(long, default_value = "127.0.0.1:9000")]
+    telemetry: String,
+    /// Record the autopilot in the synthetic world instead of the feed.
+    #[arg(long)]
+    sim: bool,
+    /// With --sim: the track.
+    #[arg(long, default_value = "classic")]
+    track: String,
+    /// Where to write the path (default with --sim: tracks/paths/TRACK.path.json).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Metres between the path's points.
+    #[arg(long, default_value_t = 0.1)]
+    spacing: f64,
+    /// Give up when the feed sends nothing for this many seconds.
+    #[arg(long, default_value_t = 10.0)]
+    silence: f64,
+}
+
+fn position(t: &Telemetry) -> [f64; 3] {
+    [f64::from(t.x), f64::from(t.y), f64::from(t.z)]
+}
+
+pub fn run(args: RecordArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.spacing > 0.0, "--spacing must be positive");
+    let (positions, source, out) = if args.sim {
+        let out = args
+            .out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("tracks/paths/{}.path.json", args.track)));
+        (
+            autopilot_lap(&args.track)?,
+            format!("rtrl autopilot, track {}", args.track),
+            out,
+        )
+    } else {
+        let out = args
+            .out
+            .clone()
+            .context("--out FILE is needed when recording the feed")?;
+        (
+            feed_lap(&args)?,
+            format!("telemetry {}", args.telemetry),
+            out,
+        )
+    };
+    let path = DemoPath::resample(&positions, args.spacing, &source)?;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    path.save(&out)?;
+    println!(
+        "wrote {}: {:.1} m, {} points every {} m",
+        out.display(),
+        path.length,
+        path.points.len(),
+        path.spacing
+    );
+    Ok(())
+}
+
+/// Positions of every physics step of the autopilot's lap, from the start to the finish.
+fn autopilot_lap(track: &str) -> anyhow::Result<Vec<[f64; 3]>> {
+    let mut world = World::new(Arc::new(Track::find(track)?), CarParams::default());
+    let pilot = Autopilot::new(&world);
+    let mut positions = vec![position(&world.telemetry())];
+    while world.finish_time().is_none() {
+        anyhow::ensure!(world.time() < 900.0, "the autopilot did not finish {track}");
+        let action = pilot.act(&world);
+        for _ in 0..10 {
+            world.physics_step(action);
+            positions.push(position(&world.telemetry()));
+        }
+    }
+    Ok(positions)
+}
+
+/// Positions from the feed: from the first movement to the finish flag. Ctrl-C gives up and
+/// writes nothing.
+fn feed_lap(args: &RecordArgs) -> anyhow::Result<Vec<[f64; 3]>> {
+    let client = TelemetryClient::connect(&args.telemetry)?;
+    let silence = Duration::from_secs_f64(args.silence);
+    let stop: &'static AtomicBool = Box::leak(Box::new(AtomicBool::new(false)));
+    ctrlc::set_handler(|| stop.store(true, Ordering::Relaxed))
+        .context("installing the Ctrl-C handler")?;
+    let bar = ProgressBar::new_spinner()
+        .with_style(ProgressStyle::with_template("{spinner} {msg}").expect("a valid template"));
+    bar.set_message(format!("waiting for telemetry on {}", args.telemetry));
+    let first = client.wait_newer(0, silence)?;
+    let start = position(&first.telemetry);
+    bar.set_message("waiting for the car to move (drive the lap to the finish; Ctrl-C gives up)");
+    let mut positions = Vec::new();
+    let mut sequence = first.sequence;
+    let mut driven = 0.0;
+    loop {
+        anyhow::ensure!(
+            !stop.load(Ordering::Relaxed),
+            "interrupted: nothing written"
+        );
+        let received = match client.wait_newer(sequence, Duration::from_millis(200)) {
+            Ok(received) => received,
+            Err(_) if client.latest().is_some_and(|r| r.age() < silence) => continue,
+            Err(e) => return Err(e.into()),
+        };
+        sequence = received.sequence;
+        let telemetry = received.telemetry;
+        let here = position(&telemetry);
+        if positions.is_empty() {
+            let moved = (0..3)
+                .map(|i| (here[i] - start[i]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            if moved < 0.05 && telemetry.speed.abs() < 1.0 {
+                continue;
+            }
+            positions.push(start);
+        }
+        let last = *positions.last().expect("not empty");
+        driven += (0..3)
+            .map(|i| (here[i] - last[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        positions.push(here);
+        bar.set_message(format!(
+            "recording: {driven:.0} m, {:.0} km/h",
+            telemetry.speed
+        ));
+        bar.tick();
+        if telemetry.is_finished() {
+            bar.finish_with_message(format!("finished after {driven:.0} m"));
+            return Ok(positions);
+        }
+    }
+}
