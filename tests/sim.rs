@@ -208,20 +208,7 @@ fn window_reads_the_arrow_keys_and_backspace_respawns() {
         return;
     };
     let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let window = loop {
-        let found = Command::new("xdotool")
-            .args(["search", "--name", "^rtrl-sim$"])
-            .output()
-            .expect("xdotool (apt package xdotool)");
-        let found = String::from_utf8_lossy(&found.stdout).trim().to_owned();
-        if let Some(id) = found.lines().next() {
-            break id.to_owned();
-        }
-        assert!(Instant::now() < deadline, "no rtrl-sim window");
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    xdotool(&["windowactivate", "--sync", &window]);
+    focus_sim_window();
     let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
     stream
         .set_read_timeout(Some(Duration::from_secs(5)))
@@ -502,4 +489,81 @@ fn record_from_a_silent_feed_says_so_and_writes_nothing() {
         "{stderr}"
     );
     assert!(!file.exists());
+}
+
+/// Waits for the `rtrl-sim` window and gives it the keyboard focus.
+fn focus_sim_window() {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let window = loop {
+        let found = Command::new("xdotool")
+            .args(["search", "--name", "^rtrl-sim$"])
+            .output()
+            .expect("xdotool (apt package xdotool)");
+        let found = String::from_utf8_lossy(&found.stdout).trim().to_owned();
+        if let Some(id) = found.lines().next() {
+            break id.to_owned();
+        }
+        assert!(Instant::now() < deadline, "no rtrl-sim window");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    xdotool(&["windowactivate", "--sync", &window]);
+}
+
+#[test]
+fn keyboard_controller_drives_the_sim_and_releases_every_key_on_drop_and_panic() {
+    use control::{Action, Controller, KeyboardConfig, KeyboardController};
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
+    focus_sim_window();
+    let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
+    stream
+        .set_read_timeout(Some(Duration::from_secs(5)))
+        .unwrap();
+    let mut keyboard = KeyboardController::new(&KeyboardConfig::default()).unwrap();
+    keyboard.apply(Action::new(1.0, 0.0, 0.0)).unwrap();
+    std::thread::sleep(Duration::from_millis(1000));
+    let fast = newest_frame(&mut stream);
+    assert!(fast.speed > 20.0 && fast.gas == 1.0, "gas: {fast:?}");
+    keyboard.apply(Action::new(1.0, 0.0, 1.0)).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let turning = newest_frame(&mut stream);
+    assert_eq!(turning.steer, 1.0, "right: {turning:?}");
+    assert!(
+        turning.z < fast.z,
+        "turning right on the first straight (along +x) goes to -z: {turning:?}"
+    );
+    keyboard.apply(Action::new(0.0, 1.0, 0.0)).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let braking = newest_frame(&mut stream);
+    assert!(
+        braking.brake == 1.0 && braking.speed < turning.speed,
+        "brake: {braking:?}"
+    );
+    drop(keyboard);
+    std::thread::sleep(Duration::from_millis(200));
+    let released = newest_frame(&mut stream);
+    assert_eq!(
+        (released.gas, released.brake, released.steer),
+        (0.0, 0.0, 0.0),
+        "after drop: {released:?}"
+    );
+
+    // A panic with keys held: unwinding drops the controller, which lets go.
+    let panicked = std::thread::spawn(|| {
+        let mut keyboard = KeyboardController::new(&KeyboardConfig::default()).unwrap();
+        keyboard.apply(Action::new(1.0, 0.0, -1.0)).unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+        panic!("a bug with the accelerator held");
+    })
+    .join();
+    assert!(panicked.is_err());
+    std::thread::sleep(Duration::from_millis(200));
+    let after_panic = newest_frame(&mut stream);
+    assert_eq!(
+        (after_panic.gas, after_panic.steer),
+        (0.0, 0.0),
+        "after a panic: {after_panic:?}"
+    );
 }

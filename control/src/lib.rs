@@ -6,5 +6,29 @@
 //! no libtorch and type-checks for Windows.
 
 mod action;
+#[cfg(windows)]
+pub mod gamepad;
+pub mod keyboard;
 
 pub use action::Action;
+#[cfg(windows)]
+pub use gamepad::GamepadController;
+pub use keyboard::{KeyboardConfig, KeyboardController};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ControlError {
+    #[error("keyboard: {0} (on Linux the game needs an X11 display with the XTEST extension)")]
+    Keyboard(String),
+    #[error("gamepad: {0}")]
+    Gamepad(String),
+}
+
+/// Something that drives the game. Implementations release everything when dropped.
+pub trait Controller {
+    /// Puts the controls in the state of `action` (sending only what changed).
+    fn apply(&mut self, action: Action) -> Result<(), ControlError>;
+    /// Lets go of everything.
+    fn release_all(&mut self) -> Result<(), ControlError>;
+    /// Respawns the car (a tap held long enough for the game to see it).
+    fn respawn(&mut self) -> Result<(), ControlError>;
+}
