@@ -3,14 +3,14 @@
 //! with a sequence number and its arrival time, reconnects with backoff when the feed drops,
 //! and says clearly when nothing fresh arrives instead of hanging.
 
-use std::io::{ErrorKind, Read};
+use std::io::{ErrorKind, Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use crate::telemetry::{FRAME_BYTES, Telemetry};
+use crate::telemetry::{EXTENDED_BYTES, EXTENDED_MAGIC, EXTENDED_REQUEST, FRAME_BYTES, Telemetry};
 
 /// How long a read waits before the thread looks at its stop flag.
 const READ_POLL: Duration = Duration::from_millis(100);
@@ -35,6 +35,8 @@ pub enum TelemetryError {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Received {
     pub telemetry: Telemetry,
+    /// The game's clock at this frame, from rtrl's extended frame (`None` from a plain plugin).
+    pub game_time_ms: Option<u32>,
     /// 1 for the first frame this client received, then one more per frame (across
     /// reconnections).
     pub sequence: u64,
@@ -162,13 +164,18 @@ fn read_forever(address: std::net::SocketAddr, shared: &Shared, stop: &AtomicBoo
 }
 
 /// Reads until the connection ends or `stop`; publishes the newest whole frame of each read.
+/// The first bytes tell the kind of frame: rtrl's extended frames start with its magic, plain
+/// frames never do.
 fn read_frames(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool, sequence: &mut u64) {
     if stream.set_read_timeout(Some(READ_POLL)).is_err() {
         return;
     }
-    let mut buffer = [0u8; 64 * FRAME_BYTES];
+    // Ask for extended frames; a plain plugin never reads this.
+    let _ = stream.write_all(&EXTENDED_REQUEST);
+    let mut buffer = [0u8; 64 * EXTENDED_BYTES];
     // Bytes of a frame not yet complete, carried to the next read.
     let mut pending = 0;
+    let mut frame_bytes = None;
     while !stop.load(Ordering::Relaxed) {
         let read = match stream.read(&mut buffer[pending..]) {
             Ok(0) => return,
@@ -178,28 +185,55 @@ fn read_frames(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool, sequen
         };
         let received_at = Instant::now();
         let filled = pending + read;
-        let whole = filled / FRAME_BYTES;
+        let size = match frame_bytes {
+            Some(size) => size,
+            None if filled < EXTENDED_MAGIC.len() => {
+                pending = filled;
+                continue;
+            }
+            None => {
+                let extended = buffer[..EXTENDED_MAGIC.len()] == EXTENDED_MAGIC;
+                *frame_bytes.insert(if extended {
+                    EXTENDED_BYTES
+                } else {
+                    FRAME_BYTES
+                })
+            }
+        };
+        let whole = filled / size;
         if whole > 0 {
-            let newest: &[u8; FRAME_BYTES] = buffer[(whole - 1) * FRAME_BYTES..whole * FRAME_BYTES]
-                .try_into()
-                .expect("one frame");
+            let newest = &buffer[(whole - 1) * size..whole * size];
+            let decoded = if size == EXTENDED_BYTES {
+                let Some((telemetry, time)) =
+                    Telemetry::from_extended_bytes(newest.try_into().expect("one frame"))
+                else {
+                    tracing::warn!("telemetry stream out of step; reconnecting");
+                    return;
+                };
+                (telemetry, Some(time))
+            } else {
+                (
+                    Telemetry::from_le_bytes(newest.try_into().expect("one frame")),
+                    None,
+                )
+            };
             *sequence += whole as u64;
             let received = Received {
-                telemetry: Telemetry::from_le_bytes(newest),
+                telemetry: decoded.0,
+                game_time_ms: decoded.1,
                 sequence: *sequence,
                 received_at,
             };
             *shared.latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(received);
             shared.arrived.notify_all();
         }
-        pending = filled - whole * FRAME_BYTES;
-        buffer.copy_within(whole * FRAME_BYTES..filled, 0);
+        pending = filled - whole * size;
+        buffer.copy_within(whole * size..filled, 0);
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use std::io::Write;
     use std::net::TcpListener;
 
     use super::*;
@@ -231,6 +265,53 @@ mod tests {
         assert_eq!(received.sequence, 3);
         assert_eq!((received.telemetry.x, received.telemetry.speed), (3.0, 6.0));
         assert!(received.age() < Duration::from_secs(5));
+    }
+
+    #[test]
+    fn one_byte_writes_and_many_frames_in_one_write_both_frame_right() {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let client = TelemetryClient::connect(&listener.local_addr().unwrap().to_string()).unwrap();
+        let (mut server, _) = listener.accept().unwrap();
+        server.set_nodelay(true).unwrap();
+        for byte in frame(1.0) {
+            server.write_all(&[byte]).unwrap();
+            server.flush().unwrap();
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let one = client.wait_newer(0, Duration::from_secs(5)).unwrap();
+        assert_eq!(
+            (one.sequence, one.telemetry.x, one.game_time_ms),
+            (1, 1.0, None)
+        );
+        // Five frames in one write: all counted, the newest kept.
+        let five: Vec<u8> = (2..7).flat_map(|k| frame(k as f32)).collect();
+        server.write_all(&five).unwrap();
+        let newest = client.wait_newer(5, Duration::from_secs(5)).unwrap();
+        assert_eq!((newest.sequence, newest.telemetry.x), (6, 6.0));
+    }
+
+    #[test]
+    fn extended_frames_carry_the_game_time_when_asked_for() {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let client = TelemetryClient::connect(&listener.local_addr().unwrap().to_string()).unwrap();
+        let (mut server, _) = listener.accept().unwrap();
+        let mut request = [0; 8];
+        server.read_exact(&mut request).unwrap();
+        assert_eq!(request, EXTENDED_REQUEST);
+        let telemetry = Telemetry::from_le_bytes(&frame(4.0));
+        let bytes = [
+            telemetry.to_extended_bytes(1000),
+            telemetry.to_extended_bytes(1016),
+        ]
+        .concat();
+        server.write_all(&bytes[..30]).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        server.write_all(&bytes[30..]).unwrap();
+        let received = client.wait_newer(1, Duration::from_secs(5)).unwrap();
+        assert_eq!(
+            (received.telemetry.x, received.game_time_ms),
+            (4.0, Some(1016))
+        );
     }
 
     #[test]

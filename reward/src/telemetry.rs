@@ -4,6 +4,17 @@
 /// Bytes in one frame of the plain protocol.
 pub const FRAME_BYTES: usize = 44;
 
+/// rtrl's extended frame: `RTRL`, a little-endian u32 version (1), the 11 floats, and the
+/// game time in milliseconds as a little-endian u32: 56 bytes. A plugin sends it instead of
+/// the plain frame once a client has written [`EXTENDED_REQUEST`] after connecting; plain
+/// plugins ignore the request and keep sending 44-byte frames (whose first four bytes, a
+/// speed, are never `RTRL`).
+pub const EXTENDED_MAGIC: [u8; 4] = *b"RTRL";
+pub const EXTENDED_VERSION: u32 = 1;
+pub const EXTENDED_BYTES: usize = 56;
+/// What a client writes to ask for extended frames: the magic and the version.
+pub const EXTENDED_REQUEST: [u8; 8] = [b'R', b'T', b'R', b'L', 1, 0, 0, 0];
+
 /// One game frame of telemetry, in the order the plugin writes it.
 ///
 /// Units follow the game: speed in km/h, distance driven and position in metres with `y` up
@@ -39,6 +50,28 @@ impl Telemetry {
             *value = f32::from_le_bytes(chunk.try_into().expect("4-byte chunk"));
         }
         Self::from_array(values)
+    }
+
+    /// The extended frame of this telemetry at `game_time_ms`.
+    pub fn to_extended_bytes(&self, game_time_ms: u32) -> [u8; EXTENDED_BYTES] {
+        let mut bytes = [0; EXTENDED_BYTES];
+        bytes[..4].copy_from_slice(&EXTENDED_MAGIC);
+        bytes[4..8].copy_from_slice(&EXTENDED_VERSION.to_le_bytes());
+        bytes[8..52].copy_from_slice(&self.to_le_bytes());
+        bytes[52..].copy_from_slice(&game_time_ms.to_le_bytes());
+        bytes
+    }
+
+    /// Telemetry and game time of an extended frame; `None` when the magic or version is not
+    /// rtrl's (the stream is out of step).
+    pub fn from_extended_bytes(bytes: &[u8; EXTENDED_BYTES]) -> Option<(Self, u32)> {
+        let version = u32::from_le_bytes(bytes[4..8].try_into().expect("4 bytes"));
+        if bytes[..4] != EXTENDED_MAGIC || version != EXTENDED_VERSION {
+            return None;
+        }
+        let plain: &[u8; FRAME_BYTES] = bytes[8..52].try_into().expect("44 bytes");
+        let game_time = u32::from_le_bytes(bytes[52..].try_into().expect("4 bytes"));
+        Some((Self::from_le_bytes(plain), game_time))
     }
 
     pub fn to_array(&self) -> [f32; 11] {
@@ -102,5 +135,13 @@ mod tests {
         assert_eq!(&bytes[0..4], &(-2.0f32).to_le_bytes());
         assert_eq!(&bytes[40..44], &13.0f32.to_le_bytes());
         assert_eq!(Telemetry::from_le_bytes(&bytes), frame);
+        let extended = frame.to_extended_bytes(123_456);
+        assert_eq!(
+            Telemetry::from_extended_bytes(&extended),
+            Some((frame, 123_456))
+        );
+        let mut shifted = extended;
+        shifted[0] = b'X';
+        assert_eq!(Telemetry::from_extended_bytes(&shifted), None);
     }
 }

@@ -149,7 +149,7 @@ pub fn run(
             }
             report.finish_time = Some(time);
         }
-        server.publish(&world.telemetry());
+        server.publish(&world.telemetry(), (world.time() * 1000.0) as u32);
         if let Some(window) = window.as_mut() {
             if !window.is_open() {
                 break;

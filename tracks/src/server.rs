@@ -2,7 +2,7 @@
 //! little-endian f32 per game frame, no header) to every client that connects, newest frame
 //! only, clients coming and going as they like.
 
-use std::io::Write;
+use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -10,6 +10,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use reward::Telemetry;
+use reward::telemetry::EXTENDED_REQUEST;
 
 /// How often idle threads look at the stop flag.
 const POLL: Duration = Duration::from_millis(20);
@@ -25,11 +26,15 @@ pub enum ServerError {
     },
 }
 
+/// The newest frame: its sequence number, the telemetry and the game time in milliseconds.
 #[derive(Default)]
 struct Latest {
-    frame: Mutex<(u64, Telemetry)>,
+    frame: Mutex<(u64, Telemetry, u32)>,
     changed: Condvar,
 }
+
+/// How long a new client has to ask for extended frames.
+const REQUEST_WAIT: Duration = Duration::from_millis(50);
 
 /// Serves telemetry until dropped.
 pub struct TelemetryServer {
@@ -71,10 +76,11 @@ impl TelemetryServer {
         self.address
     }
 
-    /// Makes `frame` the newest frame; every client gets it (clients that are behind skip to it).
-    pub fn publish(&self, frame: &Telemetry) {
+    /// Makes `frame` (at game time `game_time_ms`) the newest frame; every client gets it
+    /// (clients that are behind skip to it).
+    pub fn publish(&self, frame: &Telemetry, game_time_ms: u32) {
         let mut latest = self.latest.frame.lock().unwrap_or_else(|e| e.into_inner());
-        *latest = (latest.0 + 1, *frame);
+        *latest = (latest.0 + 1, *frame, game_time_ms);
         self.latest.changed.notify_all();
     }
 }
@@ -113,24 +119,35 @@ fn accept(listener: TcpListener, latest: Arc<Latest>, stop: Arc<AtomicBool>) {
     }
 }
 
+/// Sends frames to one client: rtrl's extended frames if it asks for them right after
+/// connecting, the plugin's plain 44-byte frames otherwise.
 fn serve(mut stream: TcpStream, peer: SocketAddr, latest: &Latest, stop: &AtomicBool) {
     let _ = stream.set_nodelay(true);
     let _ = stream.set_nonblocking(false);
+    let mut request = [0; EXTENDED_REQUEST.len()];
+    let extended = stream.set_read_timeout(Some(REQUEST_WAIT)).is_ok()
+        && stream.read_exact(&mut request).is_ok()
+        && request == EXTENDED_REQUEST;
     let mut sent = 0;
     while !stop.load(Ordering::Relaxed) {
         let frame = {
             let guard = latest.frame.lock().unwrap_or_else(|e| e.into_inner());
             let (guard, _) = latest
                 .changed
-                .wait_timeout_while(guard, POLL, |(sequence, _)| *sequence == sent)
+                .wait_timeout_while(guard, POLL, |(sequence, ..)| *sequence == sent)
                 .unwrap_or_else(|e| e.into_inner());
             if guard.0 == sent {
                 continue;
             }
             sent = guard.0;
-            guard.1
+            (guard.1, guard.2)
         };
-        if let Err(e) = stream.write_all(&frame.to_le_bytes()) {
+        let written = if extended {
+            stream.write_all(&frame.0.to_extended_bytes(frame.1))
+        } else {
+            stream.write_all(&frame.0.to_le_bytes())
+        };
+        if let Err(e) = written {
             tracing::info!(%peer, "telemetry client left: {e}");
             return;
         }
@@ -139,8 +156,6 @@ fn serve(mut stream: TcpStream, peer: SocketAddr, latest: &Latest, stop: &Atomic
 
 #[cfg(test)]
 mod tests {
-    use std::io::Read;
-
     use super::*;
     use reward::telemetry::FRAME_BYTES;
 
@@ -164,11 +179,12 @@ mod tests {
             let mut seen = 0;
             while seen < 20 {
                 x += 1.0;
-                server.publish(&Telemetry {
+                let frame = Telemetry {
                     x,
                     speed: 100.0,
                     ..Telemetry::default()
-                });
+                };
+                server.publish(&frame, 0);
                 std::thread::sleep(Duration::from_millis(2));
                 let frame = read_frame(&mut stream);
                 assert!(frame.x > last_x, "{} then {}", last_x, frame.x);
@@ -177,6 +193,30 @@ mod tests {
                 seen += 1;
             }
         }
+    }
+
+    #[test]
+    fn a_client_that_asks_gets_extended_frames_with_the_game_time() {
+        let server = TelemetryServer::bind("127.0.0.1:0").unwrap();
+        let client = reward::TelemetryClient::connect(&server.address().to_string()).unwrap();
+        let deadline = std::time::Instant::now() + Duration::from_secs(5);
+        let received = loop {
+            server.publish(
+                &Telemetry {
+                    x: 3.0,
+                    ..Telemetry::default()
+                },
+                4321,
+            );
+            if let Ok(received) = client.wait_newer(0, Duration::from_millis(20)) {
+                break received;
+            }
+            assert!(std::time::Instant::now() < deadline, "no frame");
+        };
+        assert_eq!(
+            (received.telemetry.x, received.game_time_ms),
+            (3.0, Some(4321))
+        );
     }
 
     #[test]
