@@ -6,6 +6,8 @@ use std::path::Path;
 use agent::device::DeviceChoice;
 use anyhow::Context;
 use capture::{LidarConfig, StackConfig};
+use control::KeyboardConfig;
+use reward::RewardConfig;
 use serde::{Deserialize, Serialize};
 
 /// Every setting rtrl reads, with its default.
@@ -20,6 +22,10 @@ pub struct Config {
     pub lidar: LidarConfig,
     /// The image pipeline's frame stack.
     pub images: StackConfig,
+    /// The progress reward's constants (DESIGN.md §6).
+    pub reward: RewardConfig,
+    /// Keys of the keyboard controller.
+    pub keyboard: KeyboardConfig,
 }
 
 impl Config {
@@ -57,6 +63,8 @@ mod tests {
         };
         config.lidar.beams = 7;
         config.images.side = 32;
+        config.reward.look_ahead = 300;
+        config.keyboard.layout = control::keyboard::Layout::Wasd;
         assert_eq!(Config::parse(&config.to_toml()).unwrap(), config);
     }
 

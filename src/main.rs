@@ -1,6 +1,7 @@
 //! `rtrl`: the command line. Wiring only: every capability lives in a workspace crate.
 
 mod config;
+mod keys;
 mod observe;
 mod record;
 mod sim;
@@ -55,6 +56,8 @@ enum Command {
     Capture(observe::CaptureArgs),
     /// Record a demonstration lap (the reward's path) from the telemetry feed or the autopilot.
     Record(record::RecordArgs),
+    /// Hold an action on the keyboard for a while: check that the game receives rtrl's keys.
+    Keys(keys::KeysArgs),
 }
 
 /// Full-batch Adam steps of the libtorch learning check.
@@ -92,6 +95,7 @@ fn main() -> anyhow::Result<()> {
         Command::Replay(args) => observe::replay(args, &config)?,
         Command::Capture(args) => observe::capture(args)?,
         Command::Record(args) => record::run(args)?,
+        Command::Keys(args) => keys::run(args, &config.keyboard)?,
     }
     Ok(())
 }

@@ -567,3 +567,43 @@ fn keyboard_controller_drives_the_sim_and_releases_every_key_on_drop_and_panic()
         "after a panic: {after_panic:?}"
     );
 }
+
+#[test]
+fn ctrl_c_on_rtrl_keys_lets_every_key_go() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
+    focus_sim_window();
+    let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
+    stream
+        .set_read_timeout(Some(Duration::from_secs(5)))
+        .unwrap();
+    let keys = Command::new(env!("CARGO_BIN_EXE_rtrl"))
+        .args(["keys", "--action", "1,0,-1", "--seconds", "30"])
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("start rtrl keys");
+    let mut keys = Running(keys);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while newest_frame(&mut stream).gas != 1.0 {
+        assert!(
+            Instant::now() < deadline,
+            "the keys never reached the window"
+        );
+    }
+    let interrupted = Command::new("kill")
+        .args(["-INT", &keys.0.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(interrupted.success());
+    let status = keys.0.wait().expect("rtrl keys exits");
+    assert!(status.success(), "{status:?}");
+    std::thread::sleep(Duration::from_millis(200));
+    let after = newest_frame(&mut stream);
+    assert_eq!(
+        (after.gas, after.steer),
+        (0.0, 0.0),
+        "after Ctrl-C: {after:?}"
+    );
+}

@@ -315,13 +315,18 @@ mod tests {
     }
 
     #[test]
-    fn a_dropped_feed_is_reconnected() {
+    fn a_restarted_server_is_reconnected() {
         let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-        let client = TelemetryClient::connect(&listener.local_addr().unwrap().to_string()).unwrap();
+        let address = listener.local_addr().unwrap();
+        let client = TelemetryClient::connect(&address.to_string()).unwrap();
         let (mut first, _) = listener.accept().unwrap();
         first.write_all(&frame(1.0)).unwrap();
         let one = client.wait_newer(0, Duration::from_secs(5)).unwrap();
+        // The game quits: connection and listening socket gone. It comes back on the same port.
         drop(first);
+        drop(listener);
+        std::thread::sleep(Duration::from_millis(300));
+        let listener = TcpListener::bind(address).unwrap();
         let (mut second, _) = listener.accept().unwrap();
         second.write_all(&frame(7.0)).unwrap();
         let two = client
