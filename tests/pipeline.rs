@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use capture::{Lidar, LidarConfig, Pixels};
-use tracks::render::{Appearance, Camera, Raster, Renderer};
+use tracks::render::Renderer;
 use tracks::{Autopilot, CarParams, Track, World};
 
 /// The lidar's distance on each beam if it stopped at the first pixel whose exact ground
@@ -26,15 +26,7 @@ fn lidar_matches_the_renderers_ground_truth_within_a_pixel_on_200_frames() {
     let mut frames = 0;
     for name in ["technical", "oval"] {
         let track = Arc::new(Track::find(name).unwrap());
-        let raster = Arc::new(Raster::new(&track));
-        let renderer = Renderer::new(
-            &track,
-            raster,
-            958,
-            488,
-            Camera::default(),
-            Appearance::default(),
-        );
+        let renderer = Renderer::standard(&track, 958, 488);
         let lidar = Lidar::new(LidarConfig::default(), 958, 488).unwrap();
         let mut world = World::new(track.clone(), CarParams::default());
         let pilot = Autopilot::new(&world);

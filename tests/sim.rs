@@ -57,6 +57,15 @@ fn start_sim(args: &[&str]) -> (Running, String) {
     (running, address)
 }
 
+/// A raw connection to the sim's telemetry, reads timing out after 5 s.
+fn telemetry_stream(address: &str) -> TcpStream {
+    let stream = TcpStream::connect(address).expect("connect to the telemetry");
+    stream
+        .set_read_timeout(Some(Duration::from_secs(5)))
+        .unwrap();
+    stream
+}
+
 fn read_frame(stream: &mut TcpStream) -> Telemetry {
     let mut bytes = [0; FRAME_BYTES];
     stream
@@ -75,10 +84,7 @@ fn headless_autopilot_serves_until_the_finish_then_keeps_the_finished_state() {
         "--time-scale",
         "10",
     ]);
-    let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
-    stream
-        .set_read_timeout(Some(Duration::from_secs(5)))
-        .unwrap();
+    let mut stream = telemetry_stream(&address);
     let deadline = Instant::now() + Duration::from_secs(30);
     let mut last = read_frame(&mut stream);
     let mut frames = 1;
@@ -162,10 +168,7 @@ fn window_titled_rtrl_sim_opens_on_the_x_display() {
         assert!(Instant::now() < deadline, "no rtrl-sim window:\n{tree}");
         std::thread::sleep(Duration::from_millis(100));
     }
-    let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
-    stream
-        .set_read_timeout(Some(Duration::from_secs(5)))
-        .unwrap();
+    let mut stream = telemetry_stream(&address);
     let first = read_frame(&mut stream);
     std::thread::sleep(Duration::from_millis(500));
     let mut later = read_frame(&mut stream);
@@ -209,10 +212,7 @@ fn window_reads_the_arrow_keys_and_backspace_respawns() {
     };
     let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
     focus_sim_window();
-    let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
-    stream
-        .set_read_timeout(Some(Duration::from_secs(5)))
-        .unwrap();
+    let mut stream = telemetry_stream(&address);
     assert_eq!(
         newest_frame(&mut stream).speed,
         0.0,
@@ -245,20 +245,12 @@ fn captured_sim_window_gives_the_renderers_lidar_for_the_same_car_state() {
         return;
     };
     use capture::{CaptureMethod, Lidar, LidarConfig, WindowCapture};
-    use tracks::render::{Appearance, Camera, Raster, Renderer};
+    use tracks::render::Renderer;
     // No autopilot and no keys: the car stands on the start line.
     let (_sim, _address) = start_sim(&["--track", "oval", "--no-hud"]);
     let track = std::sync::Arc::new(tracks::Track::find("oval").unwrap());
     let world = tracks::World::new(track.clone(), tracks::CarParams::default());
-    let raster = std::sync::Arc::new(Raster::new(&track));
-    let renderer = Renderer::new(
-        &track,
-        raster,
-        958,
-        488,
-        Camera::default(),
-        Appearance::default(),
-    );
+    let renderer = Renderer::standard(&track, 958, 488);
     let mut rendered = vec![0; 4 * 958 * 488];
     renderer.render(world.pose(), &mut rendered);
     let lidar = Lidar::new(LidarConfig::default(), 958, 488).unwrap();
@@ -517,10 +509,7 @@ fn keyboard_controller_drives_the_sim_and_releases_every_key_on_drop_and_panic()
     };
     let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
     focus_sim_window();
-    let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
-    stream
-        .set_read_timeout(Some(Duration::from_secs(5)))
-        .unwrap();
+    let mut stream = telemetry_stream(&address);
     let mut keyboard = KeyboardController::new(&KeyboardConfig::default()).unwrap();
     keyboard.apply(Action::new(1.0, 0.0, 0.0)).unwrap();
     std::thread::sleep(Duration::from_millis(1000));
@@ -575,10 +564,7 @@ fn ctrl_c_on_rtrl_keys_lets_every_key_go() {
     };
     let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
     focus_sim_window();
-    let mut stream = TcpStream::connect(&address).expect("connect to the telemetry");
-    stream
-        .set_read_timeout(Some(Duration::from_secs(5)))
-        .unwrap();
+    let mut stream = telemetry_stream(&address);
     let keys = Command::new(env!("CARGO_BIN_EXE_rtrl"))
         .args(["keys", "--action", "1,0,-1", "--seconds", "30"])
         .stdout(Stdio::null())

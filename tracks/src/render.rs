@@ -443,6 +443,20 @@ impl Renderer {
         }
     }
 
+    /// A renderer of `track` at `width`×`height` with its own raster, the default camera and
+    /// the default look.
+    pub fn standard(track: &Track, width: usize, height: usize) -> Self {
+        let raster = Arc::new(Raster::new(track));
+        Self::new(
+            track,
+            raster,
+            width,
+            height,
+            Camera::default(),
+            Appearance::default(),
+        )
+    }
+
     pub fn width(&self) -> usize {
         self.width
     }
@@ -685,15 +699,7 @@ mod tests {
 
     fn renderer(width: usize, height: usize) -> (Track, Renderer) {
         let track = Track::find("oval").unwrap();
-        let raster = Arc::new(Raster::new(&track));
-        let renderer = Renderer::new(
-            &track,
-            raster,
-            width,
-            height,
-            Camera::default(),
-            Appearance::default(),
-        );
+        let renderer = Renderer::standard(&track, width, height);
         (track, renderer)
     }
 
