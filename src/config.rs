@@ -4,6 +4,8 @@
 use std::path::Path;
 
 use agent::device::DeviceChoice;
+use agent::env::sim::RacingSettings;
+use agent::env::{DelayConfig, LiveConfig, Pipeline, RealTimeConfig, SimConfig};
 use anyhow::Context;
 use capture::{LidarConfig, StackConfig};
 use control::KeyboardConfig;
@@ -18,6 +20,17 @@ pub struct Config {
     pub seed: u64,
     /// Where tensors live: `auto` (CUDA when available), `cpu`, `cuda` or `cuda:N`.
     pub device: DeviceChoice,
+    /// The observation of the racing envs: `lidar` (speed + 4 scans, for an MLP) or `images`
+    /// (4 grey 64×64 frames + speed, gear, rpm, for a CNN).
+    pub pipeline: Pipeline,
+    /// The real-time loop: time step, capture offset, timeout, action buffer, episode length.
+    pub real_time: RealTimeConfig,
+    /// The synthetic env: track, frame size, action delay, start spread.
+    pub sim: SimConfig,
+    /// The live game: profile (sim or trackmania), window, telemetry, demonstration path.
+    pub live: LiveConfig,
+    /// Random action and observation delays (for DCAC): constant, uniform or wifi laws.
+    pub delays: DelayConfig,
     /// The pixel lidar (DESIGN.md §5).
     pub lidar: LidarConfig,
     /// The image pipeline's frame stack.
@@ -37,7 +50,20 @@ impl Config {
     }
 
     pub fn parse(text: &str) -> anyhow::Result<Self> {
-        Ok(toml::from_str(text)?)
+        let config: Self = toml::from_str(text)?;
+        config.real_time.validate()?;
+        Ok(config)
+    }
+
+    /// What the racing envs share, from this config.
+    pub fn racing(&self) -> RacingSettings {
+        RacingSettings {
+            pipeline: self.pipeline,
+            lidar: self.lidar.clone(),
+            images: self.images.clone(),
+            timing: self.real_time.clone(),
+            reward: self.reward.clone(),
+        }
     }
 
     pub fn to_toml(&self) -> String {
@@ -65,6 +91,12 @@ mod tests {
         config.images.side = 32;
         config.reward.look_ahead = 300;
         config.keyboard.layout = control::keyboard::Layout::Wasd;
+        config.pipeline = Pipeline::Images;
+        config.real_time.time_step = 0.02;
+        config.sim.track = "oval".into();
+        config.live.profile = agent::env::LiveProfile::Trackmania;
+        config.live.path = Some("maps/a.path.json".into());
+        config.delays.action = agent::env::DelayLaw::Uniform { low: 0, high: 2 };
         assert_eq!(Config::parse(&config.to_toml()).unwrap(), config);
     }
 
@@ -81,6 +113,20 @@ mod tests {
         let err = Config::parse("[lidar]\nbeam = 3\n").unwrap_err();
         assert!(
             format!("{err:#}").contains("unknown field `beam`"),
+            "{err:#}"
+        );
+    }
+
+    #[test]
+    fn bad_pipeline_and_bad_timing_are_refused() {
+        let err = Config::parse("pipeline = \"pixels\"").unwrap_err();
+        assert!(
+            format!("{err:#}").contains("unknown variant `pixels`"),
+            "{err:#}"
+        );
+        let err = Config::parse("[real_time]\nobs_capture = 0.2\n").unwrap_err();
+        assert!(
+            format!("{err:#}").contains("obs_capture = 0.2 must lie between"),
             "{err:#}"
         );
     }

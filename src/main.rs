@@ -1,5 +1,6 @@
 //! `rtrl`: the command line. Wiring only: every capability lives in a workspace crate.
 
+mod bench;
 mod config;
 mod keys;
 mod observe;
@@ -58,6 +59,8 @@ enum Command {
     Record(record::RecordArgs),
     /// Hold an action on the keyboard for a while: check that the game receives rtrl's keys.
     Keys(keys::KeysArgs),
+    /// Time the real-time loop (--loop) and the synthetic env (--env).
+    Bench(bench::BenchArgs),
 }
 
 /// Full-batch Adam steps of the libtorch learning check.
@@ -96,6 +99,7 @@ fn main() -> anyhow::Result<()> {
         Command::Capture(args) => observe::capture(args)?,
         Command::Record(args) => record::run(args)?,
         Command::Keys(args) => keys::run(args, &config.keyboard)?,
+        Command::Bench(args) => bench::run(args, &config)?,
     }
     Ok(())
 }

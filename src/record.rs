@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use reward::{DemoPath, Telemetry, TelemetryClient};
+use reward::{DemoPath, TelemetryClient};
 use tracks::{Autopilot, CarParams, Track, World};
 
 #[derive(Args, Debug)]
@@ -32,10 +32,6 @@ pub struct RecordArgs {
     /// Give up when the feed sends nothing for this many seconds.
     #[arg(long, default_value_t = 10.0)]
     silence: f64,
-}
-
-fn position(t: &Telemetry) -> [f64; 3] {
-    [f64::from(t.x), f64::from(t.y), f64::from(t.z)]
 }
 
 pub fn run(args: RecordArgs) -> anyhow::Result<()> {
@@ -79,17 +75,9 @@ pub fn run(args: RecordArgs) -> anyhow::Result<()> {
 /// Positions of every physics step of the autopilot's lap, from the start to the finish.
 fn autopilot_lap(track: &str) -> anyhow::Result<Vec<[f64; 3]>> {
     let mut world = World::new(Arc::new(Track::find(track)?), CarParams::default());
-    let pilot = Autopilot::new(&world);
-    let mut positions = vec![position(&world.telemetry())];
-    while world.finish_time().is_none() {
-        anyhow::ensure!(world.time() < 900.0, "the autopilot did not finish {track}");
-        let action = pilot.act(&world);
-        for _ in 0..10 {
-            world.physics_step(action);
-            positions.push(position(&world.telemetry()));
-        }
-    }
-    Ok(positions)
+    Autopilot::new(&world)
+        .demonstration(&mut world, 900.0)
+        .with_context(|| format!("the autopilot did not finish {track}"))
 }
 
 /// Positions from the feed: from the first movement to the finish flag. Ctrl-C gives up and
@@ -104,7 +92,7 @@ fn feed_lap(args: &RecordArgs) -> anyhow::Result<Vec<[f64; 3]>> {
         .with_style(ProgressStyle::with_template("{spinner} {msg}").expect("a valid template"));
     bar.set_message(format!("waiting for telemetry on {}", args.telemetry));
     let first = client.wait_newer(0, silence)?;
-    let start = position(&first.telemetry);
+    let start = first.telemetry.position();
     bar.set_message("waiting for the car to move (drive the lap to the finish; Ctrl-C gives up)");
     let mut positions = Vec::new();
     let mut sequence = first.sequence;
@@ -121,7 +109,7 @@ fn feed_lap(args: &RecordArgs) -> anyhow::Result<Vec<[f64; 3]>> {
         };
         sequence = received.sequence;
         let telemetry = received.telemetry;
-        let here = position(&telemetry);
+        let here = telemetry.position();
         if positions.is_empty() {
             let moved = (0..3)
                 .map(|i| (here[i] - start[i]).powi(2))

@@ -5,10 +5,6 @@ use std::sync::Arc;
 use reward::{DemoPath, EpisodeEnd, ProgressReward, RewardConfig, Telemetry};
 use tracks::{Autopilot, CarParams, Track, World};
 
-fn position(t: &Telemetry) -> [f64; 3] {
-    [f64::from(t.x), f64::from(t.y), f64::from(t.z)]
-}
-
 /// The autopilot's lap on `track`: the telemetry of every physics step (for the path) and of
 /// every 50 ms step (what an environment sees).
 fn autopilot_lap(track: &str) -> (Vec<Telemetry>, Vec<Telemetry>) {
@@ -29,12 +25,12 @@ fn autopilot_lap(track: &str) -> (Vec<Telemetry>, Vec<Telemetry>) {
 #[test]
 fn a_clean_lap_earns_the_path_length_over_ten_metres_plus_the_finish() {
     let (dense, steps) = autopilot_lap("classic");
-    let positions: Vec<_> = dense.iter().map(position).collect();
+    let positions: Vec<_> = dense.iter().map(Telemetry::position).collect();
     let path = DemoPath::resample(&positions, 0.1, "autopilot").unwrap();
     let mut reward = ProgressReward::new(&path, RewardConfig::default());
     let (mut progress, mut finish, mut end) = (0.0, 0.0, None);
     for telemetry in &steps {
-        let step = reward.step(position(telemetry), telemetry.is_finished());
+        let step = reward.step(telemetry.position(), telemetry.is_finished());
         progress += step.progress;
         finish += step.finish;
         end = step.end;
@@ -57,7 +53,7 @@ fn a_crash_and_stall_ends_the_episode_for_lack_of_progress() {
     let track = Arc::new(Track::find("oval").unwrap());
     let (dense, _) = autopilot_lap("oval");
     let path = DemoPath::resample(
-        &dense.iter().map(position).collect::<Vec<_>>(),
+        &dense.iter().map(Telemetry::position).collect::<Vec<_>>(),
         0.1,
         "autopilot",
     )
@@ -76,7 +72,7 @@ fn a_crash_and_stall_ends_the_episode_for_lack_of_progress() {
         };
         world.advance(action, 0.05);
         let telemetry = world.telemetry();
-        if let Some(end) = reward.step(position(&telemetry), false).end {
+        if let Some(end) = reward.step(telemetry.position(), false).end {
             ended = Some((step, end));
             break;
         }

@@ -1,61 +1,15 @@
 //! `rtrl sim` as a process: telemetry over real loopback TCP, the window on a real X server.
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::Read;
 use std::net::TcpStream;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use reward::Telemetry;
 use reward::telemetry::FRAME_BYTES;
 
-/// Tests that open windows on the shared X display take turns, so that none covers another's.
-static DISPLAY: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn take_display() -> Option<std::sync::MutexGuard<'static, ()>> {
-    if std::env::var_os("DISPLAY").is_none() {
-        eprintln!("skipped: no DISPLAY (./x test starts Xvfb and openbox)");
-        return None;
-    }
-    Some(
-        DISPLAY
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner()),
-    )
-}
-
-/// A child process killed (by PID) and reaped when the test ends, pass or fail.
-struct Running(Child);
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Starts `rtrl sim ARGS --port 0` and returns it with the telemetry address it printed.
-fn start_sim(args: &[&str]) -> (Running, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_rtrl"))
-        .arg("sim")
-        .args(args)
-        .args(["--port", "0"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("start rtrl sim");
-    let stdout = child.stdout.take().expect("piped stdout");
-    let running = Running(child);
-    let mut line = String::new();
-    BufReader::new(stdout)
-        .read_line(&mut line)
-        .expect("first line");
-    let address = line
-        .trim()
-        .rsplit_once("telemetry on ")
-        .map(|(_, address)| address.to_owned())
-        .unwrap_or_else(|| panic!("no telemetry address in {line:?}"));
-    (running, address)
-}
+mod common;
+use common::{Running, focus_sim_window, start_sim, take_display, xdotool};
 
 /// A raw connection to the sim's telemetry, reads timing out after 5 s.
 fn telemetry_stream(address: &str) -> TcpStream {
@@ -182,19 +136,6 @@ fn window_titled_rtrl_sim_opens_on_the_x_display() {
 }
 
 /// Runs `xdotool ARGS` against the display of the test.
-fn xdotool(args: &[&str]) -> String {
-    let out = Command::new("xdotool")
-        .args(args)
-        .output()
-        .expect("xdotool (apt package xdotool)");
-    assert!(
-        out.status.success(),
-        "xdotool {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).trim().to_owned()
-}
-
 /// The newest frame: reads until the socket has had nothing new for a moment.
 fn newest_frame(stream: &mut TcpStream) -> Telemetry {
     let mut frame = read_frame(stream);
@@ -484,23 +425,6 @@ fn record_from_a_silent_feed_says_so_and_writes_nothing() {
 }
 
 /// Waits for the `rtrl-sim` window and gives it the keyboard focus.
-fn focus_sim_window() {
-    let deadline = Instant::now() + Duration::from_secs(10);
-    let window = loop {
-        let found = Command::new("xdotool")
-            .args(["search", "--name", "^rtrl-sim$"])
-            .output()
-            .expect("xdotool (apt package xdotool)");
-        let found = String::from_utf8_lossy(&found.stdout).trim().to_owned();
-        if let Some(id) = found.lines().next() {
-            break id.to_owned();
-        }
-        assert!(Instant::now() < deadline, "no rtrl-sim window");
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    xdotool(&["windowactivate", "--sync", &window]);
-}
-
 #[test]
 fn keyboard_controller_drives_the_sim_and_releases_every_key_on_drop_and_panic() {
     use control::{Action, Controller, KeyboardConfig, KeyboardController};

@@ -5,4 +5,5 @@
 //! `control`, `reward` and `tracks` for the world it learns in.
 
 pub mod device;
+pub mod env;
 pub mod torch_check;

@@ -39,6 +39,48 @@ pub trait Pixels {
     fn rgb(&self, row: usize, column: usize) -> [u8; 3];
 }
 
+/// Red, green and blue of a pixel of a packed RGBA buffer `width` pixels wide.
+#[inline]
+fn rgb_at(rgba: &[u8], width: usize, row: usize, column: usize) -> [u8; 3] {
+    let at = 4 * (row * width + column);
+    [rgba[at], rgba[at + 1], rgba[at + 2]]
+}
+
+/// A packed RGBA buffer borrowed as [`Pixels`] (a frame drawn in place, no copy).
+#[derive(Clone, Copy, Debug)]
+pub struct RgbaPixels<'a> {
+    rgba: &'a [u8],
+    width: usize,
+    height: usize,
+}
+
+impl<'a> RgbaPixels<'a> {
+    /// `rgba` must hold `4 · width · height` bytes.
+    pub fn new(rgba: &'a [u8], width: usize, height: usize) -> Self {
+        assert_eq!(rgba.len(), 4 * width * height, "RGBA buffer size");
+        Self {
+            rgba,
+            width,
+            height,
+        }
+    }
+}
+
+impl Pixels for RgbaPixels<'_> {
+    fn width(&self) -> usize {
+        self.width
+    }
+
+    fn height(&self) -> usize {
+        self.height
+    }
+
+    #[inline]
+    fn rgb(&self, row: usize, column: usize) -> [u8; 3] {
+        rgb_at(self.rgba, self.width, row, column)
+    }
+}
+
 impl Pixels for Frame {
     fn width(&self) -> usize {
         Frame::width(self) as usize
@@ -50,8 +92,6 @@ impl Pixels for Frame {
 
     #[inline]
     fn rgb(&self, row: usize, column: usize) -> [u8; 3] {
-        let at = 4 * (row * Frame::width(self) as usize + column);
-        let rgba = self.rgba();
-        [rgba[at], rgba[at + 1], rgba[at + 2]]
+        rgb_at(self.rgba(), Frame::width(self) as usize, row, column)
     }
 }

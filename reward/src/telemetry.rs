@@ -122,6 +122,11 @@ impl Telemetry {
     pub fn is_finished(&self) -> bool {
         self.finished >= 0.5
     }
+
+    /// The car's position `[x, y, z]`, metres, as the reward's path stores it.
+    pub fn position(&self) -> [f64; 3] {
+        [f64::from(self.x), f64::from(self.y), f64::from(self.z)]
+    }
 }
 
 #[cfg(test)]

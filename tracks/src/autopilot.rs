@@ -55,6 +55,25 @@ impl Autopilot {
         Action::new(gas as f32, brake as f32, steer as f32)
     }
 
+    /// The telemetry positions of every physics step of a fresh lap, from the start line to the
+    /// finish, decisions every 50 ms: a demonstration for the progress reward. `None` when the
+    /// lap does not finish within `max_seconds`.
+    pub fn demonstration(&self, world: &mut World, max_seconds: f64) -> Option<Vec<[f64; 3]>> {
+        world.reset();
+        let mut positions = vec![world.telemetry().position()];
+        while world.finish_time().is_none() {
+            if world.time() >= max_seconds {
+                return None;
+            }
+            let action = self.act(world);
+            for _ in 0..10 {
+                world.physics_step(action);
+                positions.push(world.telemetry().position());
+            }
+        }
+        Some(positions)
+    }
+
     /// Drives a fresh lap to the finish (or until `max_seconds`), at `time_step` per decision.
     pub fn drive_lap(&self, world: &mut World, time_step: f64, max_seconds: f64) -> LapReport {
         world.reset();

@@ -93,10 +93,10 @@ impl World {
         self.state.heading += heading;
     }
 
-    /// Advances `duration` seconds (rounded to whole physics steps) under `action`. After the
-    /// finish the world stays as it was at the finish.
+    /// Advances `duration` seconds (rounded to whole physics steps, so under half a step is
+    /// none) under `action`. After the finish the world stays as it was at the finish.
     pub fn advance(&mut self, action: Action, duration: f64) {
-        let steps = (duration / PHYSICS_DT).round().max(1.0) as usize;
+        let steps = (duration / PHYSICS_DT).round().max(0.0) as usize;
         for _ in 0..steps {
             self.physics_step(action);
         }

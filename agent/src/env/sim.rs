@@ -1,0 +1,245 @@
+//! The synthetic world as a turn-based env at the live loop's time step: the same observation
+//! builders, the same reward (fed by the world's telemetry) and the same action buffer, and by
+//! default the live loop's one-step action delay, so that what it teaches transfers.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use capture::{LidarConfig, RgbaPixels, StackConfig};
+use control::Action;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use reward::{DemoPath, ProgressReward, RewardConfig};
+use serde::{Deserialize, Serialize};
+use tracks::render::Renderer;
+use tracks::{Autopilot, CarParams, StartSpread, Track, World};
+
+use super::observation::{ActionBuffer, Observer, Pipeline};
+use super::realtime::RealTimeConfig;
+use super::{ActionSpace, Env, EnvError, Info, Observation, ObservationSpace, Step, check_action};
+
+/// Metres between the demonstration path's points (DESIGN.md §6).
+const PATH_SPACING: f64 = 0.1;
+/// Longest autopilot lap tried when making a track's demonstration.
+const DEMONSTRATION_SECONDS: f64 = 900.0;
+
+/// The synthetic env's own settings (`[sim]` in the config).
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// A built-in track (classic, oval, technical, long), generated-SEED, or a .toml file.
+    pub track: String,
+    /// The frame the observation is taken from; the lidar scales with it.
+    pub width: usize,
+    pub height: usize,
+    /// Steps from choosing an action to the world applying it (1: as in the live loop, where a
+    /// step's observation is captured before its action is chosen).
+    pub action_delay: usize,
+    /// Largest sideways offset of a seeded start, metres.
+    pub start_lateral: f64,
+    /// Largest heading error of a seeded start, degrees.
+    pub start_heading: f64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            track: "classic".into(),
+            width: 256,
+            height: 128,
+            action_delay: 1,
+            start_lateral: 0.0,
+            start_heading: 0.0,
+        }
+    }
+}
+
+/// What the racing envs share: which observation, its settings, the loop and the reward.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RacingSettings {
+    pub pipeline: Pipeline,
+    pub lidar: LidarConfig,
+    pub images: StackConfig,
+    pub timing: RealTimeConfig,
+    pub reward: RewardConfig,
+}
+
+/// The synthetic world stepped one time step per call, as fast as the CPU allows.
+pub struct SimEnv {
+    world: World,
+    renderer: Renderer,
+    /// Full frame for the image pipeline (the lidar shades only the pixels it reads).
+    frame: Vec<u8>,
+    pipeline: Pipeline,
+    observer: Observer,
+    reward: ProgressReward,
+    actions: ActionBuffer,
+    /// The action applied during the previous step, then those chosen but not applied yet.
+    queue: VecDeque<Action>,
+    timing: RealTimeConfig,
+    action_delay: usize,
+    steps: usize,
+    over: bool,
+    rng: ChaCha8Rng,
+}
+
+impl SimEnv {
+    pub fn new(config: &SimConfig, settings: &RacingSettings, seed: u64) -> Result<Self, EnvError> {
+        settings.timing.validate()?;
+        let track = Arc::new(Track::find(&config.track)?);
+        let world =
+            World::new(track.clone(), CarParams::default()).with_start_spread(StartSpread {
+                lateral: config.start_lateral,
+                heading: config.start_heading.to_radians(),
+            });
+        let path = demonstration(&track)?;
+        let observer = Observer::new(
+            settings.pipeline,
+            &settings.lidar,
+            &settings.images,
+            config.width,
+            config.height,
+        )?;
+        let frame = match settings.pipeline {
+            Pipeline::Lidar => Vec::new(),
+            Pipeline::Images => vec![0; 4 * config.width * config.height],
+        };
+        Ok(Self {
+            renderer: Renderer::standard(&track, config.width, config.height),
+            world,
+            frame,
+            pipeline: settings.pipeline,
+            observer,
+            reward: ProgressReward::new(&path, settings.reward.clone()),
+            actions: ActionBuffer::new(settings.timing.act_buf_len, 3),
+            queue: VecDeque::with_capacity(config.action_delay + 2),
+            timing: settings.timing.clone(),
+            action_delay: config.action_delay,
+            steps: 0,
+            over: true,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        })
+    }
+
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    fn observe(&mut self, first: bool) -> Result<Observation, EnvError> {
+        let telemetry = self.world.telemetry();
+        let pose = self.world.pose();
+        match self.pipeline {
+            Pipeline::Lidar => {
+                let view = self.renderer.view(pose);
+                if first {
+                    self.observer.reset(&view, &telemetry)
+                } else {
+                    self.observer.observe(&view, &telemetry)
+                }
+            }
+            Pipeline::Images => {
+                self.renderer.render(pose, &mut self.frame);
+                let pixels =
+                    RgbaPixels::new(&self.frame, self.renderer.width(), self.renderer.height());
+                if first {
+                    self.observer.reset(&pixels, &telemetry)
+                } else {
+                    self.observer.observe(&pixels, &telemetry)
+                }
+            }
+        }
+    }
+}
+
+/// The track's demonstration path: the autopilot's lap, recorded from the world's telemetry
+/// and resampled as `rtrl record` does.
+pub fn demonstration(track: &Arc<Track>) -> Result<DemoPath, EnvError> {
+    let mut world = World::new(track.clone(), CarParams::default());
+    let positions = Autopilot::new(&world)
+        .demonstration(&mut world, DEMONSTRATION_SECONDS)
+        .ok_or_else(|| {
+            EnvError::Setup(format!(
+                "the autopilot cannot finish track {} to record its demonstration",
+                track.name
+            ))
+        })?;
+    Ok(DemoPath::resample(
+        &positions,
+        PATH_SPACING,
+        &format!("rtrl autopilot, track {}", track.name),
+    )?)
+}
+
+impl Env for SimEnv {
+    fn observation_space(&self) -> ObservationSpace {
+        self.actions.extend_space(self.observer.space())
+    }
+
+    fn action_space(&self) -> ActionSpace {
+        ActionSpace { dim: 3 }
+    }
+
+    fn reset(&mut self, seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
+        let seed = seed.unwrap_or_else(|| self.rng.next_u64());
+        self.world.reset_with_seed(seed);
+        self.reward.reset();
+        self.actions.reset(&[0.0; 3]);
+        self.queue.clear();
+        self.queue.extend(std::iter::repeat_n(
+            Action::default(),
+            self.action_delay + 1,
+        ));
+        self.steps = 0;
+        self.over = false;
+        let mut observation = self.observe(true)?;
+        self.actions.append_to(&mut observation);
+        let info = Info {
+            path_index: Some(self.reward.index()),
+            position: Some(self.world.telemetry().position()),
+            ..Info::default()
+        };
+        Ok((observation, info))
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
+        check_action(self.action_space(), action)?;
+        if self.over {
+            return Err(EnvError::EpisodeOver);
+        }
+        let chosen = Action::new(action[0], action[1], action[2]);
+        self.queue.push_back(chosen);
+        // As in the live loop: the rest of the previous step under its action, then this
+        // step's action (chosen `action_delay` steps ago) until the capture.
+        let previous = self
+            .queue
+            .pop_front()
+            .expect("the queue holds the applied action");
+        let current = self.queue[0];
+        self.world
+            .advance(previous, self.timing.time_step - self.timing.obs_capture);
+        self.world.advance(current, self.timing.obs_capture);
+        let mut observation = self.observe(false)?;
+        self.actions.push(&chosen.to_array());
+        self.actions.append_to(&mut observation);
+        let telemetry = self.world.telemetry();
+        let position = telemetry.position();
+        let reward = self.reward.step(position, telemetry.is_finished());
+        self.steps += 1;
+        let terminated = reward.end.is_some();
+        let truncated = !terminated && self.steps >= self.timing.ep_max_length;
+        self.over = terminated || truncated;
+        Ok(Step {
+            observation,
+            reward: reward.total,
+            terminated,
+            truncated,
+            info: Info {
+                end: reward.end,
+                path_index: Some(reward.index),
+                position: Some(position),
+                lap_time: self.world.finish_time(),
+                delays: None,
+            },
+        })
+    }
+}

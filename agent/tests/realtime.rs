@@ -1,0 +1,317 @@
+//! The real-time loop's timing (DESIGN.md §4) with a scripted interface that logs when each
+//! action was sent and each observation captured. Timing tests run one at a time.
+
+use std::io::Write;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use agent::env::realtime::Observed;
+use agent::env::{
+    ActionSpace, Env, EnvError, Info, Observation, ObservationSpace, RealTimeConfig, RealTimeEnv,
+    RealTimeInterface,
+};
+
+static TIMING: Mutex<()> = Mutex::new(());
+
+fn one_at_a_time() -> MutexGuard<'static, ()> {
+    TIMING.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+#[derive(Default)]
+struct Log {
+    sent: Vec<(Instant, f32)>,
+    captured: Vec<Instant>,
+    waits: usize,
+}
+
+/// Observation: how many observations it has taken. Reward 1 a step.
+struct Scripted {
+    log: Arc<Mutex<Log>>,
+    count: f32,
+}
+
+impl Scripted {
+    fn new() -> (Self, Arc<Mutex<Log>>) {
+        let log = Arc::new(Mutex::new(Log::default()));
+        (
+            Self {
+                log: log.clone(),
+                count: 0.0,
+            },
+            log,
+        )
+    }
+}
+
+impl RealTimeInterface for Scripted {
+    fn observation_space(&self) -> ObservationSpace {
+        ObservationSpace::floats(&[("count", 1)])
+    }
+
+    fn action_space(&self) -> ActionSpace {
+        ActionSpace { dim: 1 }
+    }
+
+    fn default_action(&self) -> Vec<f32> {
+        vec![-1.0]
+    }
+
+    fn send_control(&mut self, action: &[f32]) -> Result<(), EnvError> {
+        self.log
+            .lock()
+            .unwrap()
+            .sent
+            .push((Instant::now(), action[0]));
+        Ok(())
+    }
+
+    fn reset(&mut self, _seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
+        self.count = 0.0;
+        Ok((
+            Observation {
+                floats: vec![0.0],
+                images: None,
+            },
+            Info::default(),
+        ))
+    }
+
+    fn observe(&mut self) -> Result<Observed, EnvError> {
+        self.log.lock().unwrap().captured.push(Instant::now());
+        self.count += 1.0;
+        Ok(Observed {
+            observation: Observation {
+                floats: vec![self.count],
+                images: None,
+            },
+            reward: 1.0,
+            terminated: false,
+            info: Info::default(),
+        })
+    }
+
+    fn wait(&mut self) -> Result<(), EnvError> {
+        self.log.lock().unwrap().waits += 1;
+        Ok(())
+    }
+}
+
+fn env_at(hz: f64) -> (RealTimeEnv<Scripted>, Arc<Mutex<Log>>) {
+    let (interface, log) = Scripted::new();
+    let config = RealTimeConfig {
+        ep_max_length: 100_000,
+        ..RealTimeConfig::at_rate(hz)
+    };
+    (RealTimeEnv::new(interface, config).unwrap(), log)
+}
+
+fn ms(duration: Duration) -> f64 {
+    duration.as_secs_f64() * 1e3
+}
+
+/// Action-sent times from step `from` on, in ms after the first of them.
+fn starts(log: &Mutex<Log>) -> Vec<f64> {
+    let log = log.lock().unwrap();
+    let first = log.sent[0].0;
+    log.sent.iter().map(|(t, _)| ms(*t - first)).collect()
+}
+
+fn mean_period_at(hz: f64, steps: usize) {
+    let (mut env, log) = env_at(hz);
+    env.reset(None).unwrap();
+    for k in 0..steps {
+        env.step(&[k as f32]).unwrap();
+    }
+    let starts = starts(&log);
+    let mean = (starts[starts.len() - 1] - starts[0]) / (starts.len() - 1) as f64;
+    let nominal = 1000.0 / hz;
+    assert!(
+        (mean - nominal).abs() < 0.02 * nominal,
+        "{hz} Hz: mean period {mean:.3} ms, nominal {nominal:.3} ms"
+    );
+    let stats = env.benchmarks().time_step;
+    assert!((stats.mean() * 1e3 - nominal).abs() < 0.02 * nominal);
+    assert_eq!(env.benchmarks().timeouts, 0);
+}
+
+#[test]
+fn mean_step_period_is_within_2_percent_at_20_hz() {
+    let _one = one_at_a_time();
+    mean_period_at(20.0, 60);
+}
+
+#[test]
+fn mean_step_period_is_within_2_percent_at_100_hz() {
+    let _one = one_at_a_time();
+    mean_period_at(100.0, 300);
+}
+
+#[test]
+fn observations_are_captured_at_the_configured_offset() {
+    let _one = one_at_a_time();
+    for hz in [20.0, 100.0] {
+        let (mut env, log) = env_at(hz);
+        env.reset(None).unwrap();
+        for k in 0..40 {
+            env.step(&[k as f32]).unwrap();
+        }
+        let offset = env.config().obs_capture * 1e3;
+        let log = log.lock().unwrap();
+        for (k, ((sent, _), captured)) in log.sent.iter().zip(&log.captured).enumerate() {
+            let measured = ms(*captured - *sent);
+            assert!(
+                (measured - offset).abs() <= 1.0,
+                "{hz} Hz step {k}: captured {measured:.3} ms after the action, not {offset} ms"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_late_call_is_absorbed_by_a_shorter_next_step() {
+    let _one = one_at_a_time();
+    let (mut env, log) = env_at(20.0);
+    env.reset(None).unwrap();
+    for k in 0..5 {
+        env.step(&[k as f32]).unwrap();
+    }
+    // Inference takes 70 ms: the call comes 20 ms after the step's end, within the 50 ms
+    // timeout.
+    std::thread::sleep(Duration::from_millis(70));
+    for k in 5..8 {
+        env.step(&[k as f32]).unwrap();
+    }
+    let starts = starts(&log);
+    // Sent: reset's default, steps 0..4 on the grid, step 5 20 ms late, then on the grid again.
+    let late = 6;
+    let before = starts[late] - starts[late - 1];
+    let after = starts[late + 1] - starts[late];
+    assert!(
+        (before - 70.0).abs() < 3.0,
+        "late step started {before:.2} ms after the one before"
+    );
+    assert!(
+        (after - 30.0).abs() < 3.0,
+        "the next step lasted {after:.2} ms"
+    );
+    let grid = starts[late + 1] - starts[late - 1];
+    assert!(
+        (grid - 100.0).abs() < 1.0,
+        "back on the grid: {grid:.2} ms for two steps"
+    );
+    assert_eq!(env.benchmarks().timeouts, 0);
+}
+
+/// A `tracing` writer into a shared buffer.
+#[derive(Clone, Default)]
+struct Captured(Arc<Mutex<Vec<u8>>>);
+
+impl Write for Captured {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(bytes);
+        Ok(bytes.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+#[test]
+fn a_call_past_the_timeout_restarts_the_clock_and_warns() {
+    let _one = one_at_a_time();
+    let output = Captured::default();
+    let writer = output.clone();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .finish();
+    let (mut env, log) = env_at(20.0);
+    tracing::subscriber::with_default(subscriber, || {
+        env.reset(None).unwrap();
+        for k in 0..3 {
+            env.step(&[k as f32]).unwrap();
+        }
+        // 120 ms past the step's end: more than timeout_factor (1) × 50 ms.
+        std::thread::sleep(Duration::from_millis(170));
+        for k in 3..6 {
+            env.step(&[k as f32]).unwrap();
+        }
+    });
+    assert_eq!(env.benchmarks().timeouts, 1);
+    let text = String::from_utf8(output.0.lock().unwrap().clone()).unwrap();
+    assert!(text.contains("time step timed out"), "log: {text}");
+    let starts = starts(&log);
+    let late = 4;
+    let gap = starts[late] - starts[late - 1];
+    let next = starts[late + 1] - starts[late];
+    assert!(
+        (gap - 170.0).abs() < 3.0,
+        "the late step started after {gap:.2} ms"
+    );
+    assert!(
+        (next - 50.0).abs() < 1.0,
+        "the restarted clock gave a {next:.2} ms step"
+    );
+}
+
+#[test]
+fn the_action_buffer_truncation_and_wait_follow_the_config() {
+    let _one = one_at_a_time();
+    let (interface, log) = Scripted::new();
+    let config = RealTimeConfig {
+        time_step: 0.01,
+        obs_capture: 0.005,
+        act_buf_len: 3,
+        ep_max_length: 4,
+        ..RealTimeConfig::default()
+    };
+    let mut env = RealTimeEnv::new(interface, config).unwrap();
+    assert_eq!(env.observation_space().float_len(), 4);
+    let (first, _) = env.reset(None).unwrap();
+    assert_eq!(first.floats, vec![0.0, -1.0, -1.0, -1.0]);
+    let step = env.step(&[0.5]).unwrap();
+    // The observation captured during the first step, the buffer with the action just sent.
+    assert_eq!(step.observation.floats, vec![1.0, -1.0, -1.0, 0.5]);
+    for k in 1..4 {
+        let step = env.step(&[k as f32]).unwrap();
+        assert_eq!(step.truncated, k == 3);
+    }
+    assert!(matches!(env.step(&[0.0]), Err(EnvError::EpisodeOver)));
+    assert_eq!(
+        log.lock().unwrap().waits,
+        1,
+        "wait_on_done pauses the world once"
+    );
+    let (first, _) = env.reset(None).unwrap();
+    assert_eq!(
+        first.floats,
+        vec![0.0, -1.0, -1.0, -1.0],
+        "reset refills the buffer"
+    );
+    assert!(matches!(
+        env.step(&[0.0, 1.0]),
+        Err(EnvError::ActionSize {
+            expected: 1,
+            got: 2
+        })
+    ));
+}
+
+#[test]
+fn after_wait_the_clock_restarts_without_a_timeout() {
+    let _one = one_at_a_time();
+    let (mut env, log) = env_at(20.0);
+    env.reset(None).unwrap();
+    env.step(&[0.0]).unwrap();
+    env.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let step = env.step(&[1.0]).unwrap();
+    assert_eq!(
+        step.observation.floats[0], 2.0,
+        "the step in flight before the wait"
+    );
+    env.step(&[2.0]).unwrap();
+    assert_eq!(env.benchmarks().timeouts, 0);
+    assert_eq!(log.lock().unwrap().waits, 1);
+}

@@ -1,0 +1,293 @@
+//! `rtrl bench`: time the real-time loop at several rates (with a scripted world and with the
+//! live `rtrl sim` window), and the synthetic env's steps per second.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use agent::env::realtime::Observed;
+use agent::env::{
+    ActionSpace, Benchmarks, Env, EnvError, Info, LiveConfig, LiveRacing, Observation,
+    ObservationSpace, Pipeline, RealTimeConfig, RealTimeEnv, RealTimeInterface, SimEnv,
+    follow_the_gap,
+};
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+use tracks::Autopilot;
+
+use crate::config::Config;
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// Time the real-time loop at each rate of --hz.
+    #[arg(long = "loop")]
+    real_time_loop: bool,
+    /// Rates for --loop, Hz.
+    #[arg(long, value_delimiter = ',', default_value = "20,50,100,200")]
+    hz: Vec<f64>,
+    /// Steps per rate for --loop.
+    #[arg(long, default_value_t = 1000)]
+    steps: usize,
+    /// With --loop: only the scripted world, not the live `rtrl sim` window (which needs an X
+    /// display).
+    #[arg(long)]
+    scripted_only: bool,
+    /// Steps per second of the synthetic env (lidar and images) with the autopilot driving.
+    #[arg(long)]
+    env: bool,
+    /// One JSON object per result.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.real_time_loop || args.env,
+        "say what to time: --loop (the real-time loop) and/or --env (the synthetic env)"
+    );
+    anyhow::ensure!(
+        args.hz.iter().all(|&hz| hz > 0.0 && hz <= 10_000.0) && args.steps >= 2,
+        "--hz takes rates from 0 to 10000 and --steps at least 2"
+    );
+    let stop: &'static AtomicBool = Box::leak(Box::new(AtomicBool::new(false)));
+    ctrlc::set_handler(|| stop.store(true, Ordering::Relaxed))
+        .context("installing the Ctrl-C handler")?;
+    if args.env {
+        bench_sim_env(config, &args)?;
+    }
+    if args.real_time_loop {
+        for &hz in &args.hz {
+            let env = RealTimeEnv::new(Scripted::default(), timing(config, hz))?;
+            report(&args, "scripted", hz, drive(env, &args, hz, stop)?);
+        }
+        if args.scripted_only {
+            return Ok(());
+        }
+        if std::env::var_os("DISPLAY").is_none() {
+            println!("live: skipped (no DISPLAY; ./x test starts Xvfb, or pass --scripted-only)");
+            return Ok(());
+        }
+        let sim = SimProcess::start()?;
+        let live = LiveConfig {
+            telemetry: sim.address.clone(),
+            ..config.live.clone()
+        };
+        let racing = config.racing();
+        for &hz in &args.hz {
+            let interface = LiveRacing::connect(&live, &racing, &config.keyboard)?;
+            let env = RealTimeEnv::new(interface, timing(config, hz))?;
+            report(&args, "live sim", hz, drive(env, &args, hz, stop)?);
+        }
+    }
+    Ok(())
+}
+
+/// The config's loop at `hz`, capture at the same share of the step, episodes long enough.
+fn timing(config: &Config, hz: f64) -> RealTimeConfig {
+    let share = config.real_time.obs_capture / config.real_time.time_step;
+    RealTimeConfig {
+        time_step: 1.0 / hz,
+        obs_capture: share / hz,
+        ..config.real_time.clone()
+    }
+}
+
+/// Runs `steps` steps (resetting at episode ends) with the gap-following driver.
+fn drive<I: RealTimeInterface>(
+    mut env: RealTimeEnv<I>,
+    args: &BenchArgs,
+    hz: f64,
+    stop: &AtomicBool,
+) -> anyhow::Result<Benchmarks> {
+    let space = env.observation_space();
+    let lidar = space
+        .segments
+        .iter()
+        .find(|s| s.name == "lidar")
+        .map(|s| s.len);
+    let bar = ProgressBar::new(args.steps as u64).with_style(
+        ProgressStyle::with_template("{msg} {bar:30} {pos}/{len} steps").expect("a valid template"),
+    );
+    bar.set_message(format!("{hz} Hz"));
+    let (mut observation, _) = env.reset(None)?;
+    for _ in 0..args.steps {
+        anyhow::ensure!(!stop.load(Ordering::Relaxed), "interrupted");
+        let action = match lidar {
+            Some(len) => follow_the_gap(&observation.floats, len / 4, 4, 50.0).to_vec(),
+            None => vec![0.0; env.action_space().dim],
+        };
+        let step = env.step(&action)?;
+        observation = if step.done() {
+            env.reset(None)?.0
+        } else {
+            step.observation
+        };
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(env.benchmarks().clone())
+}
+
+fn report(args: &BenchArgs, world: &str, hz: f64, b: Benchmarks) {
+    let ms = |s: f64| s * 1e3;
+    let result = json!({
+        "world": world,
+        "hz": hz,
+        "steps": b.time_step.count() + 1,
+        "nominal_period_ms": 1e3 / hz,
+        "mean_period_ms": ms(b.time_step.mean()),
+        "period_std_ms": ms(b.time_step.deviation()),
+        "jitter_p50_ms": ms(b.start_jitter(0.5)),
+        "jitter_p99_ms": ms(b.start_jitter(0.99)),
+        "timeouts": b.timeouts,
+        "capture_offset_ms": ms(b.capture_offset.mean()),
+        "send_control_ms": ms(b.send_control.mean()),
+        "observe_ms": ms(b.observe.mean()),
+        "join_ms": ms(b.join.mean()),
+    });
+    if args.json {
+        println!("{result}");
+    } else {
+        println!(
+            "{world:>9} {hz:>6} Hz: period {:.3} ± {:.3} ms (nominal {:.3}), start jitter p50 \
+             {:.3} ms p99 {:.3} ms, {} timeouts; observe {:.3} ms, send {:.3} ms",
+            ms(b.time_step.mean()),
+            ms(b.time_step.deviation()),
+            1e3 / hz,
+            ms(b.start_jitter(0.5)),
+            ms(b.start_jitter(0.99)),
+            b.timeouts,
+            ms(b.observe.mean()),
+            ms(b.send_control.mean()),
+        );
+    }
+}
+
+fn bench_sim_env(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
+    for pipeline in [Pipeline::Lidar, Pipeline::Images] {
+        let settings = agent::env::sim::RacingSettings {
+            pipeline,
+            ..config.racing()
+        };
+        let mut env = SimEnv::new(&config.sim, &settings, config.seed)?;
+        let pilot = Autopilot::new(env.world());
+        env.reset(None)?;
+        let steps = match pipeline {
+            Pipeline::Lidar => 50_000,
+            Pipeline::Images => 10_000,
+        };
+        let started = Instant::now();
+        for _ in 0..steps {
+            let step = env.step(&pilot.act(env.world()).to_array())?;
+            if step.done() {
+                env.reset(None)?;
+            }
+        }
+        let per_second = steps as f64 / started.elapsed().as_secs_f64();
+        let (width, height) = (config.sim.width, config.sim.height);
+        if args.json {
+            println!(
+                "{}",
+                json!({"env": "sim", "pipeline": pipeline, "width": width, "height": height,
+                       "steps": steps, "steps_per_second": per_second})
+            );
+        } else {
+            println!("SimEnv {pipeline:?} ({width}×{height}): {per_second:.0} steps/s on one core");
+        }
+    }
+    Ok(())
+}
+
+/// A world that does nothing: the loop's own timing.
+#[derive(Default)]
+struct Scripted {
+    count: f32,
+}
+
+impl RealTimeInterface for Scripted {
+    fn observation_space(&self) -> ObservationSpace {
+        ObservationSpace::floats(&[("count", 1)])
+    }
+
+    fn action_space(&self) -> ActionSpace {
+        ActionSpace { dim: 3 }
+    }
+
+    fn default_action(&self) -> Vec<f32> {
+        vec![0.0; 3]
+    }
+
+    fn send_control(&mut self, _action: &[f32]) -> Result<(), EnvError> {
+        Ok(())
+    }
+
+    fn reset(&mut self, _seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
+        self.count = 0.0;
+        Ok((
+            Observation {
+                floats: vec![0.0],
+                images: None,
+            },
+            Info::default(),
+        ))
+    }
+
+    fn observe(&mut self) -> Result<Observed, EnvError> {
+        self.count += 1.0;
+        Ok(Observed {
+            observation: Observation {
+                floats: vec![self.count],
+                images: None,
+            },
+            ..Observed::default()
+        })
+    }
+}
+
+/// `rtrl sim` as a child process, killed (by PID) when dropped.
+struct SimProcess {
+    child: Child,
+    address: String,
+}
+
+impl SimProcess {
+    fn start() -> anyhow::Result<Self> {
+        let exe = std::env::current_exe().context("finding rtrl's own binary")?;
+        let mut child = Command::new(exe)
+            .args(["sim", "--port", "0"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .context("starting rtrl sim")?;
+        let mut line = String::new();
+        let stdout = child.stdout.take().context("rtrl sim's output")?;
+        let read = BufReader::new(stdout).read_line(&mut line);
+        let address = line
+            .trim()
+            .rsplit_once("telemetry on ")
+            .map(|(_, address)| address.to_owned());
+        let mut process = Self {
+            child,
+            address: String::new(),
+        };
+        match (read, address) {
+            (Ok(_), Some(address)) => {
+                process.address = address;
+                Ok(process)
+            }
+            _ => {
+                anyhow::bail!("rtrl sim did not start (printed {line:?}); is DISPLAY an X server?")
+            }
+        }
+    }
+}
+
+impl Drop for SimProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
