@@ -4,7 +4,9 @@
 use std::net::TcpListener;
 
 use agent::env::sim::RacingSettings;
-use agent::env::{Env, EnvError, LiveConfig, LiveProfile, LiveRacing, RealTimeEnv, follow_the_gap};
+use agent::env::{
+    Env, EnvError, LiveConfig, LiveProfile, LiveRacing, Pipeline, RealTimeEnv, follow_the_gap,
+};
 use control::KeyboardConfig;
 
 mod common;
@@ -80,6 +82,11 @@ fn a_scripted_policy_drives_the_sim_window_at_20_hz_for_rewards_equal_to_the_pro
             here.abs_diff(reached) <= 20,
             "car at path point {here}, reward says {reached}"
         );
+        eprintln!(
+            "episode {episodes}: {steps} steps so far, path points {first}..{reached}, reward \
+             {total:.2}, end {:?}",
+            last.info.end
+        );
         if steps >= 200 {
             assert!(total > 5.0, "the car drove over 50 m of the path: {total}");
         }
@@ -89,6 +96,42 @@ fn a_scripted_policy_drives_the_sim_window_at_20_hz_for_rewards_equal_to_the_pro
     assert_eq!(benchmarks.timeouts, 0, "no time step timed out");
     let period = benchmarks.time_step.mean();
     assert!((period - 0.05).abs() < 0.001, "mean period {period}");
+}
+
+#[test]
+fn the_image_pipeline_stacks_frames_of_the_256x128_sim_window() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, address) = start_sim(&["--size", "256x128"]);
+    focus_sim_window();
+    let settings = RacingSettings {
+        pipeline: Pipeline::Images,
+        ..RacingSettings::default()
+    };
+    let config = live_config(&address);
+    let interface = LiveRacing::connect(&config, &settings, &KeyboardConfig::default()).unwrap();
+    let mut env = RealTimeEnv::new(interface, settings.timing.clone()).unwrap();
+    let space = env.observation_space();
+    assert_eq!(space.float_len(), 3 + 6);
+    let (first, _) = env.reset(None).unwrap();
+    let stack = first.images.unwrap();
+    assert_eq!(stack.len(), 4 * 64 * 64);
+    assert_eq!(stack[..4096], stack[3 * 4096..], "reset fills the history");
+    let mut last = None;
+    for _ in 0..40 {
+        last = Some(env.step(&[1.0, 0.0, 0.0]).unwrap());
+    }
+    let last = last.unwrap();
+    let stack = last.observation.images.unwrap();
+    assert_ne!(
+        stack[..4096],
+        stack[3 * 4096..],
+        "the car moved between frames"
+    );
+    let speed = last.observation.floats[0] * 1000.0;
+    assert!(speed > 20.0, "gas held for 2 s: {speed} km/h");
+    assert_eq!(env.benchmarks().timeouts, 0);
 }
 
 #[test]

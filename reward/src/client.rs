@@ -151,6 +151,9 @@ fn read_forever(address: std::net::SocketAddr, shared: &Shared, stop: &AtomicBoo
                 backoff = FIRST_BACKOFF;
                 read_frames(stream, shared, stop, &mut sequence);
                 shared.connected.store(false, Ordering::Relaxed);
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
                 tracing::warn!(%address, "telemetry connection lost; reconnecting");
             }
             Err(e) => tracing::debug!(%address, "telemetry connect failed: {e}"),

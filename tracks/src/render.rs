@@ -522,8 +522,12 @@ const FIXED_BITS: u32 = 32;
 const FIXED_ONE: f64 = (1u64 << FIXED_BITS) as f64;
 const FIXED_FRACTION: Fixed = (1 << FIXED_BITS) - 1;
 
+/// Rounded half away from zero by a truncating cast: `f64::round` is a libm call on baseline
+/// x86-64, and the sparse path converts four values a pixel.
+#[inline(always)]
 fn to_fixed(cells: f64) -> Fixed {
-    (cells * FIXED_ONE).round() as Fixed
+    let scaled = cells * FIXED_ONE;
+    (scaled + 0.5f64.copysign(scaled)) as Fixed
 }
 
 /// One frame's viewpoint: shades any pixel on its own (the sparse path).

@@ -218,29 +218,31 @@ impl Benchmarks {
     }
 }
 
-struct StepCommand {
-    action: Vec<f32>,
+/// What the worker does for a step: capture at `capture_at`.
+struct CaptureCommand {
     capture_at: Instant,
 }
 
-struct StepReport {
+struct CaptureReport {
     observed: Result<Observed, EnvError>,
-    /// When the action was sent.
-    started: Instant,
     captured: Instant,
-    send_control: Duration,
     observe: Duration,
 }
 
-/// A step that has started: its nominal start and end.
+/// A step that has started.
 #[derive(Clone, Copy, Debug)]
 struct Running {
     nominal_start: Instant,
     nominal_end: Instant,
+    /// When its action was sent, and how long sending took.
+    started: Instant,
+    send_control: Duration,
 }
 
 /// The live loop as a turn-based [`Env`]: `step(a)` waits for the current step's end, takes
-/// the observation captured during it and starts the next step with `a`.
+/// the observation captured during it and starts the next step with `a`. The action is sent
+/// from the caller's thread (no thread wake-up delays the step's start); the capture happens on
+/// a worker thread, while the caller computes the next action.
 pub struct RealTimeEnv<I: RealTimeInterface> {
     interface: Arc<Mutex<I>>,
     config: RealTimeConfig,
@@ -248,13 +250,13 @@ pub struct RealTimeEnv<I: RealTimeInterface> {
     action_space: ActionSpace,
     default_action: Vec<f32>,
     actions: ActionBuffer,
-    commands: Option<Sender<StepCommand>>,
-    reports: Receiver<StepReport>,
+    commands: Option<Sender<CaptureCommand>>,
+    reports: Receiver<CaptureReport>,
     worker: Option<JoinHandle<()>>,
     /// The step in flight, if any.
     running: Option<Running>,
-    /// A finished step's report kept across a `wait` (the next `step` returns it).
-    paused: Option<StepReport>,
+    /// A finished step's capture kept across a `wait` (the next `step` returns it).
+    paused: Option<CaptureReport>,
     previous_start: Option<Instant>,
     returned_at: Option<Instant>,
     steps: usize,
@@ -273,25 +275,20 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
         let default_action = interface.default_action();
         check_action(action_space, &default_action)?;
         let interface = Arc::new(Mutex::new(interface));
-        let (commands, inbox) = mpsc::channel::<StepCommand>();
+        let (commands, inbox) = mpsc::channel::<CaptureCommand>();
         let (outbox, reports) = mpsc::channel();
         let shared = interface.clone();
         let worker = std::thread::Builder::new()
-            .name("rtrl-real-time".into())
+            .name("rtrl-capture".into())
             .spawn(move || {
                 for command in inbox {
-                    let mut interface = lock(&shared);
-                    let started = Instant::now();
-                    let sent = interface.send_control(&command.action);
-                    let send_control = started.elapsed();
                     sleep_until(command.capture_at);
+                    let mut interface = lock(&shared);
                     let captured = Instant::now();
-                    let observed = sent.and_then(|()| interface.observe());
-                    let report = StepReport {
+                    let observed = interface.observe();
+                    let report = CaptureReport {
                         observed,
-                        started,
                         captured,
-                        send_control,
                         observe: captured.elapsed(),
                     };
                     if outbox.send(report).is_err() {
@@ -337,10 +334,13 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
         lock(&self.interface).wait()
     }
 
-    /// Starts a step with `action` at `nominal_start`.
+    /// Starts a step: sends `action` now and has the worker capture at
+    /// `nominal_start + obs_capture`.
     fn start_step(&mut self, action: &[f32], nominal_start: Instant) -> Result<(), EnvError> {
-        let command = StepCommand {
-            action: action.to_vec(),
+        let started = Instant::now();
+        lock(&self.interface).send_control(action)?;
+        let send_control = started.elapsed();
+        let command = CaptureCommand {
             capture_at: nominal_start + self.config.obs_capture(),
         };
         self.commands
@@ -350,11 +350,13 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
         self.running = Some(Running {
             nominal_start,
             nominal_end: nominal_start + self.config.time_step(),
+            started,
+            send_control,
         });
         Ok(())
     }
 
-    fn receive(&mut self) -> Result<StepReport, EnvError> {
+    fn receive(&mut self) -> Result<CaptureReport, EnvError> {
         self.reports
             .recv()
             .map_err(|_| EnvError::Worker("it panicked or stopped during a step".into()))
@@ -382,13 +384,13 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
         now
     }
 
-    fn record(&mut self, report: &StepReport, running: Running) {
+    fn record(&mut self, report: &CaptureReport, running: Running) {
         let b = &mut self.benchmarks;
         if let Some(previous) = self.previous_start {
-            b.time_step.push((report.started - previous).as_secs_f64());
+            b.time_step.push((running.started - previous).as_secs_f64());
         }
-        self.previous_start = Some(report.started);
-        b.send_control.push(report.send_control.as_secs_f64());
+        self.previous_start = Some(running.started);
+        b.send_control.push(running.send_control.as_secs_f64());
         b.observe.push(report.observe.as_secs_f64());
         b.capture_offset.push(
             report
@@ -396,10 +398,10 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
                 .saturating_duration_since(running.nominal_start)
                 .as_secs_f64(),
         );
-        let jitter = if report.started >= running.nominal_start {
-            report.started - running.nominal_start
+        let jitter = if running.started >= running.nominal_start {
+            running.started - running.nominal_start
         } else {
-            running.nominal_start - report.started
+            running.nominal_start - running.started
         };
         b.push_jitter(jitter.as_secs_f64());
     }
