@@ -6,11 +6,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use agent::env::realtime::Observed;
 use agent::env::{
-    ActionSpace, Benchmarks, Env, EnvError, Info, LiveConfig, LiveRacing, Observation,
-    ObservationSpace, Pipeline, RealTimeConfig, RealTimeEnv, RealTimeInterface, SimEnv,
-    follow_the_gap,
+    Benchmarks, Env, LiveConfig, LiveRacing, Pipeline, RealTimeConfig, RealTimeEnv,
+    RealTimeInterface, ScriptedWorld, SimEnv, follow_the_gap,
 };
 use anyhow::Context;
 use clap::Args;
@@ -60,7 +58,8 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
     }
     if args.real_time_loop {
         for &hz in &args.hz {
-            let env = RealTimeEnv::new(Scripted::default(), timing(config, hz))?;
+            let (world, _log) = ScriptedWorld::new(vec![0.0; 3]);
+            let env = RealTimeEnv::new(world, timing(config, hz))?;
             report(&args, "scripted", hz, drive(env, &args, hz, stop)?);
         }
         if args.scripted_only {
@@ -199,52 +198,6 @@ fn bench_sim_env(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// A world that does nothing: the loop's own timing.
-#[derive(Default)]
-struct Scripted {
-    count: f32,
-}
-
-impl RealTimeInterface for Scripted {
-    fn observation_space(&self) -> ObservationSpace {
-        ObservationSpace::floats(&[("count", 1)])
-    }
-
-    fn action_space(&self) -> ActionSpace {
-        ActionSpace { dim: 3 }
-    }
-
-    fn default_action(&self) -> Vec<f32> {
-        vec![0.0; 3]
-    }
-
-    fn send_control(&mut self, _action: &[f32]) -> Result<(), EnvError> {
-        Ok(())
-    }
-
-    fn reset(&mut self, _seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
-        self.count = 0.0;
-        Ok((
-            Observation {
-                floats: vec![0.0],
-                images: None,
-            },
-            Info::default(),
-        ))
-    }
-
-    fn observe(&mut self) -> Result<Observed, EnvError> {
-        self.count += 1.0;
-        Ok(Observed {
-            observation: Observation {
-                floats: vec![self.count],
-                images: None,
-            },
-            ..Observed::default()
-        })
-    }
 }
 
 /// `rtrl sim` as a child process, killed (by PID) when dropped.

@@ -166,3 +166,65 @@ fn live_capture_on_wayland_or_without_x_says_why() {
     );
     assert!(!std::path::Path::new("/tmp/never-written").exists());
 }
+
+#[test]
+fn the_readme_config_is_the_default_config() {
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let section = &readme[readme.find("## Config").expect("a Config section")..];
+    let start = section.find("```toml\n").expect("a toml block") + "```toml\n".len();
+    let block = &section[start..start + section[start..].find("```").unwrap()];
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("readme.toml");
+    std::fs::write(&path, block).unwrap();
+    let from_readme = rtrl(&["--config", path.to_str().unwrap(), "config"]);
+    assert!(
+        from_readme.status.success(),
+        "{}",
+        text(&from_readme.stderr)
+    );
+    let defaults = rtrl(&["config"]);
+    assert_eq!(text(&from_readme.stdout), text(&defaults.stdout));
+}
+
+#[test]
+fn bench_loop_prints_the_achieved_period_and_jitter_as_json() {
+    let out = rtrl(&[
+        "bench",
+        "--loop",
+        "--scripted-only",
+        "--hz",
+        "100,200",
+        "--steps",
+        "100",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let lines: Vec<serde_json::Value> = text(&out.stdout)
+        .lines()
+        .map(|line| serde_json::from_str(line).expect("one JSON object a line"))
+        .collect();
+    assert_eq!(lines.len(), 2);
+    for (line, hz) in lines.iter().zip([100.0, 200.0]) {
+        assert_eq!(line["hz"], hz);
+        assert_eq!(line["steps"], 100);
+        let period = line["mean_period_ms"].as_f64().unwrap();
+        assert!((period - 1000.0 / hz).abs() < 0.02 * 1000.0 / hz, "{line}");
+        let (p50, p99) = (
+            line["jitter_p50_ms"].as_f64().unwrap(),
+            line["jitter_p99_ms"].as_f64().unwrap(),
+        );
+        assert!(p50 <= p99, "{line}");
+    }
+}
+
+#[test]
+fn bench_without_a_subject_says_what_it_can_time() {
+    let out = rtrl(&["bench"]);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("--loop"),
+        "{}",
+        text(&out.stderr)
+    );
+}

@@ -1,15 +1,11 @@
-//! The real-time loop's timing (DESIGN.md §4) with a scripted interface that logs when each
+//! The real-time loop's timing (DESIGN.md §4) with the scripted world, which logs when each
 //! action was sent and each observation captured. Timing tests run one at a time.
 
 use std::io::Write;
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use agent::env::realtime::Observed;
-use agent::env::{
-    ActionSpace, Env, EnvError, Info, Observation, ObservationSpace, RealTimeConfig, RealTimeEnv,
-    RealTimeInterface,
-};
+use agent::env::{Env, EnvError, RealTimeConfig, RealTimeEnv, ScriptedLog, ScriptedWorld};
 
 static TIMING: Mutex<()> = Mutex::new(());
 
@@ -17,87 +13,15 @@ fn one_at_a_time() -> MutexGuard<'static, ()> {
     TIMING.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-#[derive(Default)]
-struct Log {
-    sent: Vec<(Instant, f32)>,
-    captured: Vec<Instant>,
-    waits: usize,
+type Log = ScriptedLog;
+
+/// A scripted world whose default action (−1) differs from every action the tests send.
+fn scripted() -> (ScriptedWorld, Arc<Mutex<Log>>) {
+    ScriptedWorld::new(vec![-1.0])
 }
 
-/// Observation: how many observations it has taken. Reward 1 a step.
-struct Scripted {
-    log: Arc<Mutex<Log>>,
-    count: f32,
-}
-
-impl Scripted {
-    fn new() -> (Self, Arc<Mutex<Log>>) {
-        let log = Arc::new(Mutex::new(Log::default()));
-        (
-            Self {
-                log: log.clone(),
-                count: 0.0,
-            },
-            log,
-        )
-    }
-}
-
-impl RealTimeInterface for Scripted {
-    fn observation_space(&self) -> ObservationSpace {
-        ObservationSpace::floats(&[("count", 1)])
-    }
-
-    fn action_space(&self) -> ActionSpace {
-        ActionSpace { dim: 1 }
-    }
-
-    fn default_action(&self) -> Vec<f32> {
-        vec![-1.0]
-    }
-
-    fn send_control(&mut self, action: &[f32]) -> Result<(), EnvError> {
-        self.log
-            .lock()
-            .unwrap()
-            .sent
-            .push((Instant::now(), action[0]));
-        Ok(())
-    }
-
-    fn reset(&mut self, _seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
-        self.count = 0.0;
-        Ok((
-            Observation {
-                floats: vec![0.0],
-                images: None,
-            },
-            Info::default(),
-        ))
-    }
-
-    fn observe(&mut self) -> Result<Observed, EnvError> {
-        self.log.lock().unwrap().captured.push(Instant::now());
-        self.count += 1.0;
-        Ok(Observed {
-            observation: Observation {
-                floats: vec![self.count],
-                images: None,
-            },
-            reward: 1.0,
-            terminated: false,
-            info: Info::default(),
-        })
-    }
-
-    fn wait(&mut self) -> Result<(), EnvError> {
-        self.log.lock().unwrap().waits += 1;
-        Ok(())
-    }
-}
-
-fn env_at(hz: f64) -> (RealTimeEnv<Scripted>, Arc<Mutex<Log>>) {
-    let (interface, log) = Scripted::new();
+fn env_at(hz: f64) -> (RealTimeEnv<ScriptedWorld>, Arc<Mutex<Log>>) {
+    let (interface, log) = scripted();
     let config = RealTimeConfig {
         ep_max_length: 100_000,
         ..RealTimeConfig::at_rate(hz)
@@ -275,7 +199,7 @@ fn a_call_past_the_timeout_restarts_the_clock_and_warns() {
 #[test]
 fn the_action_buffer_truncation_and_wait_follow_the_config() {
     let _one = one_at_a_time();
-    let (interface, log) = Scripted::new();
+    let (interface, log) = scripted();
     let config = RealTimeConfig {
         time_step: 0.01,
         obs_capture: 0.005,

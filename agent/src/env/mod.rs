@@ -8,6 +8,7 @@ pub mod live;
 pub mod observation;
 pub mod pendulum;
 pub mod realtime;
+pub mod scripted;
 pub mod sim;
 
 use std::fmt;
@@ -17,6 +18,7 @@ pub use live::{LiveConfig, LiveProfile, LiveRacing};
 pub use observation::{ActionBuffer, Pipeline, follow_the_gap};
 pub use pendulum::Pendulum;
 pub use realtime::{Benchmarks, RealTimeConfig, RealTimeEnv, RealTimeInterface};
+pub use scripted::{ScriptedLog, ScriptedWorld};
 pub use sim::{SimConfig, SimEnv};
 
 /// What an environment gives the agent: a float vector (its layout named by the env's
