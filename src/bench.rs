@@ -4,14 +4,17 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
+use agent::env::sim::RacingSettings;
 use agent::env::{
-    Benchmarks, Env, LiveConfig, LiveRacing, Pipeline, RealTimeConfig, RealTimeEnv,
+    Benchmarks, Env, EnvError, LiveConfig, LiveRacing, Pipeline, RealTimeConfig, RealTimeEnv,
     RealTimeInterface, ScriptedWorld, SimEnv, follow_the_gap,
 };
 use anyhow::Context;
+use capture::WindowError;
 use clap::Args;
+use control::KeyboardConfig;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 use tracks::Autopilot;
@@ -76,12 +79,29 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
         };
         let racing = config.racing();
         for &hz in &args.hz {
-            let interface = LiveRacing::connect(&live, &racing, &config.keyboard)?;
+            let interface = connect_when_shown(&live, &racing, &config.keyboard)?;
             let env = RealTimeEnv::new(interface, timing(config, hz))?;
             report(&args, "live sim", hz, drive(env, &args, hz, stop)?);
         }
     }
     Ok(())
+}
+
+/// Connects to the sim window, giving the window manager up to 5 s to show it.
+fn connect_when_shown(
+    live: &LiveConfig,
+    racing: &RacingSettings,
+    keyboard: &KeyboardConfig,
+) -> anyhow::Result<LiveRacing> {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        match LiveRacing::connect(live, racing, keyboard) {
+            Err(EnvError::Window(WindowError::NotFound { .. })) if Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            result => return Ok(result?),
+        }
+    }
 }
 
 /// The config's loop at `hz`, capture at the same share of the step, episodes long enough.
@@ -167,7 +187,7 @@ fn report(args: &BenchArgs, world: &str, hz: f64, b: Benchmarks) {
 
 fn bench_sim_env(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
     for pipeline in [Pipeline::Lidar, Pipeline::Images] {
-        let settings = agent::env::sim::RacingSettings {
+        let settings = RacingSettings {
             pipeline,
             ..config.racing()
         };
