@@ -23,6 +23,14 @@ pub enum ControlError {
     Gamepad(String),
 }
 
+/// The real-time loop owns its controller on another thread than the one that made it.
+const _: () = {
+    const fn send<T: Send>() {}
+    send::<KeyboardController>();
+    #[cfg(windows)]
+    send::<GamepadController>();
+};
+
 /// Something that drives the game. Implementations release everything when dropped.
 pub trait Controller {
     /// Puts the controls in the state of `action` (sending only what changed).
