@@ -6,4 +6,5 @@
 
 pub mod device;
 pub mod env;
+pub mod learn;
 pub mod torch_check;
