@@ -11,11 +11,14 @@ use agent::env::{
     Benchmarks, Env, EnvError, LiveConfig, LiveRacing, Pipeline, RealTimeConfig, RealTimeEnv,
     RealTimeInterface, ScriptedWorld, SimEnv, follow_the_gap,
 };
+use agent::learn::{ReplayMemory, Sac, SacConfig};
 use anyhow::Context;
 use capture::WindowError;
 use clap::Args;
 use control::KeyboardConfig;
 use indicatif::{ProgressBar, ProgressStyle};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 use tracks::Autopilot;
 
@@ -39,6 +42,12 @@ pub struct BenchArgs {
     /// Steps per second of the synthetic env (lidar and images) with the autopilot driving.
     #[arg(long)]
     env: bool,
+    /// SAC updates per second: the lidar MLP (83 inputs, 2 × 256), batch 256, on `--device`.
+    #[arg(long)]
+    learn: bool,
+    /// Updates timed by --learn.
+    #[arg(long, default_value_t = 500)]
+    updates: usize,
     /// One JSON object per result.
     #[arg(long)]
     json: bool,
@@ -46,8 +55,9 @@ pub struct BenchArgs {
 
 pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
     anyhow::ensure!(
-        args.real_time_loop || args.env,
-        "say what to time: --loop (the real-time loop) and/or --env (the synthetic env)"
+        args.real_time_loop || args.env || args.learn,
+        "say what to time: --loop (the real-time loop), --env (the synthetic env), --learn (SAC \
+         updates)"
     );
     anyhow::ensure!(
         args.hz.iter().all(|&hz| hz > 0.0 && hz <= 10_000.0) && args.steps >= 2,
@@ -58,6 +68,9 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
         .context("installing the Ctrl-C handler")?;
     if args.env {
         bench_sim_env(config, &args)?;
+    }
+    if args.learn {
+        bench_learn(config, &args)?;
     }
     if args.real_time_loop {
         for &hz in &args.hz {
@@ -216,6 +229,49 @@ fn bench_sim_env(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
         } else {
             println!("SimEnv {pipeline:?} ({width}×{height}): {per_second:.0} steps/s on one core");
         }
+    }
+    Ok(())
+}
+
+/// Times SAC updates (sampling included) on a memory of random lidar-sized transitions.
+fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
+    const OBSERVATION: usize = 83;
+    const ACTION: usize = 3;
+    let device = config.device.resolve().context("choosing the device")?;
+    tch::manual_seed(config.seed as i64);
+    let sac_config = SacConfig::default();
+    let (batch, hidden) = (sac_config.batch_size, sac_config.hidden.clone());
+    let mut sac = Sac::new(OBSERVATION, ACTION, sac_config, device)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let mut memory = ReplayMemory::new(10_000, OBSERVATION, ACTION);
+    let mut random =
+        |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    for _ in 0..10_000 {
+        let (observation, action, next) =
+            (random(OBSERVATION), random(ACTION), random(OBSERVATION));
+        memory.push(&observation, &action, f64::from(action[0]), &next, false);
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed + 1);
+    for _ in 0..20 {
+        sac.update(&memory.sample(batch, &mut rng, device));
+    }
+    let started = Instant::now();
+    for _ in 0..args.updates {
+        sac.update(&memory.sample(batch, &mut rng, device));
+    }
+    let per_second = args.updates as f64 / started.elapsed().as_secs_f64();
+    if args.json {
+        println!(
+            "{}",
+            json!({"learn": "sac", "observation": OBSERVATION, "action": ACTION, "batch": batch,
+                   "hidden": hidden, "device": format!("{device:?}"), "updates": args.updates,
+                   "updates_per_second": per_second})
+        );
+    } else {
+        println!(
+            "SAC update ({OBSERVATION} → {hidden:?}, batch {batch}) on {device:?}: {per_second:.0} \
+             updates/s"
+        );
     }
     Ok(())
 }
