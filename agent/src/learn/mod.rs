@@ -1,5 +1,6 @@
 //! Learning (DESIGN.md §7): networks, replay memory, SAC and the training loop.
 
+pub mod dcac;
 pub mod memory;
 pub mod model;
 pub mod sac;
