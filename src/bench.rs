@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 
 use agent::env::sim::RacingSettings;
 use agent::env::{
-    Benchmarks, Env, EnvError, LiveConfig, LiveRacing, Pipeline, RealTimeConfig, RealTimeEnv,
-    RealTimeInterface, ScriptedWorld, SimEnv, follow_the_gap,
+    Benchmarks, Env, EnvError, LiveConfig, LiveRacing, Pipeline, RealTimeEnv, RealTimeInterface,
+    ScriptedWorld, SimEnv, follow_the_gap,
 };
 use agent::learn::{ReplayMemory, Sac, SacConfig};
 use anyhow::Context;
@@ -75,7 +75,7 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
     if args.real_time_loop {
         for &hz in &args.hz {
             let (world, _log) = ScriptedWorld::new(vec![0.0; 3]);
-            let env = RealTimeEnv::new(world, timing(config, hz))?;
+            let env = RealTimeEnv::new(world, config.real_time.at_rate(hz))?;
             report(&args, "scripted", hz, drive(env, &args, hz, stop)?);
         }
         if args.scripted_only {
@@ -93,7 +93,7 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
         let racing = config.racing();
         for &hz in &args.hz {
             let interface = connect_when_shown(&live, &racing, &config.keyboard)?;
-            let env = RealTimeEnv::new(interface, timing(config, hz))?;
+            let env = RealTimeEnv::new(interface, config.real_time.at_rate(hz))?;
             report(&args, "live sim", hz, drive(env, &args, hz, stop)?);
         }
     }
@@ -114,16 +114,6 @@ fn connect_when_shown(
             }
             result => return Ok(result?),
         }
-    }
-}
-
-/// The config's loop at `hz`, capture at the same share of the step, episodes long enough.
-fn timing(config: &Config, hz: f64) -> RealTimeConfig {
-    let share = config.real_time.obs_capture / config.real_time.time_step;
-    RealTimeConfig {
-        time_step: 1.0 / hz,
-        obs_capture: share / hz,
-        ..config.real_time.clone()
     }
 }
 

@@ -92,7 +92,7 @@ mod tests {
         config.reward.look_ahead = 300;
         config.keyboard.layout = control::keyboard::Layout::Wasd;
         config.pipeline = Pipeline::Images;
-        config.real_time = agent::env::RealTimeConfig::at_rate(50.0);
+        config.real_time = agent::env::RealTimeConfig::default().at_rate(50.0);
         config.sim.track = "oval".into();
         config.live.profile = agent::env::LiveProfile::Trackmania;
         config.live.path = Some("maps/a.path.json".into());

@@ -24,7 +24,7 @@ fn env_at(hz: f64) -> (RealTimeEnv<ScriptedWorld>, Arc<Mutex<Log>>) {
     let (interface, log) = scripted();
     let config = RealTimeConfig {
         ep_max_length: 100_000,
-        ..RealTimeConfig::at_rate(hz)
+        ..RealTimeConfig::default().at_rate(hz)
     };
     (RealTimeEnv::new(interface, config).unwrap(), log)
 }

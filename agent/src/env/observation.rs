@@ -76,6 +76,13 @@ impl Observer {
         })
     }
 
+    pub fn pipeline(&self) -> Pipeline {
+        match self {
+            Self::Lidar { .. } => Pipeline::Lidar,
+            Self::Images { .. } => Pipeline::Images,
+        }
+    }
+
     /// The layout of what [`Observer::observe`] returns.
     pub fn space(&self) -> ObservationSpace {
         match self {

@@ -45,13 +45,12 @@ impl Default for RealTimeConfig {
 }
 
 impl RealTimeConfig {
-    /// At `hz` steps a second, capturing at the same share of the step as the defaults (80 %).
-    pub fn at_rate(hz: f64) -> Self {
-        let defaults = Self::default();
+    /// This loop at `hz` steps a second, capturing at the same share of the step.
+    pub fn at_rate(&self, hz: f64) -> Self {
         Self {
             time_step: 1.0 / hz,
-            obs_capture: defaults.obs_capture / defaults.time_step / hz,
-            ..defaults
+            obs_capture: self.obs_capture / self.time_step / hz,
+            ..self.clone()
         }
     }
 

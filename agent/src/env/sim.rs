@@ -70,7 +70,6 @@ pub struct SimEnv {
     renderer: Renderer,
     /// Full frame for the image pipeline (the lidar shades only the pixels it reads).
     frame: Vec<u8>,
-    pipeline: Pipeline,
     observer: Observer,
     reward: ProgressReward,
     actions: ActionBuffer,
@@ -108,7 +107,6 @@ impl SimEnv {
             renderer: Renderer::standard(&track, config.width, config.height),
             world,
             frame,
-            pipeline: settings.pipeline,
             observer,
             reward: ProgressReward::new(&path, settings.reward.clone()),
             actions: ActionBuffer::new(settings.timing.act_buf_len, 3),
@@ -128,7 +126,7 @@ impl SimEnv {
     fn observe(&mut self, first: bool) -> Result<Observation, EnvError> {
         let telemetry = self.world.telemetry();
         let pose = self.world.pose();
-        match self.pipeline {
+        match self.observer.pipeline() {
             Pipeline::Lidar => {
                 let view = self.renderer.view(pose);
                 if first {
