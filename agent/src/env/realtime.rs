@@ -121,10 +121,10 @@ pub struct Observed {
     pub info: Info,
 }
 
-/// Sleeps until `deadline`: the system sleep until about 1 ms before, then a spin, since a
-/// plain sleep overshoots by up to a scheduler tick.
+/// Sleeps until `deadline`: the system sleep until 2 ms before, then a spin, since a plain
+/// sleep overshoots (on this project's VMs by up to 1 ms when idle, more under load).
 pub fn sleep_until(deadline: Instant) {
-    const SPIN: Duration = Duration::from_millis(1);
+    const SPIN: Duration = Duration::from_millis(2);
     loop {
         let now = Instant::now();
         let Some(left) = deadline
