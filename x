@@ -16,7 +16,7 @@ VENV=$CACHE_DIR/venv-torch-$TORCH_VERSION
 # bindgen need to build, plus Xvfb and an EWMH window manager for the live tests.
 APT_PACKAGES=(pkg-config libclang-dev libxcb1-dev libxcb-shm0-dev libxcb-randr0-dev
   libgbm-dev libpipewire-0.3-dev libwayland-dev libegl-dev libxkbcommon-dev
-  xvfb xauth openbox x11-utils xdotool)
+  xvfb xauth openbox x11-utils xdotool fonts-dejavu-core)
 
 say() { printf '\033[1m./x:\033[0m %s\n' "$*" >&2; }
 

@@ -6,6 +6,7 @@ use std::path::Path;
 use agent::device::DeviceChoice;
 use agent::env::sim::RacingSettings;
 use agent::env::{DelayConfig, LiveConfig, Pipeline, RealTimeConfig, SimConfig};
+use agent::learn::{SacConfig, TrainConfig};
 use anyhow::Context;
 use capture::{LidarConfig, StackConfig};
 use control::KeyboardConfig;
@@ -39,6 +40,11 @@ pub struct Config {
     pub reward: RewardConfig,
     /// Keys of the keyboard controller.
     pub keyboard: KeyboardConfig,
+    /// The learner: networks, learning rate, discount, entropy, batch.
+    pub sac: SacConfig,
+    /// The training run: budget, random steps first, update ratio, memory, evaluation,
+    /// checkpoints, reports.
+    pub train: TrainConfig,
 }
 
 impl Config {
@@ -52,6 +58,8 @@ impl Config {
     pub fn parse(text: &str) -> anyhow::Result<Self> {
         let config: Self = toml::from_str(text)?;
         config.real_time.validate()?;
+        config.sac.validate().map_err(anyhow::Error::msg)?;
+        config.train.validate().map_err(anyhow::Error::msg)?;
         Ok(config)
     }
 
@@ -97,6 +105,8 @@ mod tests {
         config.live.profile = agent::env::LiveProfile::Trackmania;
         config.live.path = Some("maps/a.path.json".into());
         config.delays.action = agent::env::DelayLaw::Uniform { low: 0, high: 2 };
+        config.sac.hidden = vec![64];
+        config.train.steps = 5;
         assert_eq!(Config::parse(&config.to_toml()).unwrap(), config);
     }
 

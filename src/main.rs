@@ -4,8 +4,10 @@ mod bench;
 mod config;
 mod keys;
 mod observe;
+mod plot;
 mod record;
 mod sim;
+mod train;
 
 use std::path::PathBuf;
 
@@ -37,8 +39,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Train a driver on the built-in track (for now: the libtorch learning check, see below).
-    Train,
+    /// Train a driver with SAC on the synthetic track (default: lidar, classic) into a run folder.
+    Train(train::TrainArgs),
+    /// Drive a saved policy for some laps and print lap times and finishes.
+    Run(train::RunArgs),
+    /// Learning curves and the best lap's map of a training run, as PNG.
+    Plot(plot::PlotArgs),
     /// Check this installation: libtorch links, CUDA is seen, a small network learns.
     Doctor {
         /// Print the report as one JSON object.
@@ -76,14 +82,9 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let config = effective_config(&cli)?;
     match cli.command {
-        Command::Train => {
-            println!(
-                "rtrl train: SAC on the built-in track is not implemented yet (issue 7).\n\
-                 Running what exists today instead: the libtorch learning check."
-            );
-            let report = run_check(&config)?;
-            print_report(&report);
-        }
+        Command::Train(args) => train::train(args, &config)?,
+        Command::Run(args) => train::run(args, &config)?,
+        Command::Plot(args) => plot::run(args)?,
         Command::Doctor { json } => {
             let report = run_check(&config)?;
             if json {

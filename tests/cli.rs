@@ -26,15 +26,6 @@ fn doctor_proves_libtorch_learns() {
 }
 
 #[test]
-fn train_says_plainly_what_it_runs() {
-    let out = rtrl(&["train", "--device", "cpu"]);
-    assert!(out.status.success(), "{}", text(&out.stderr));
-    let stdout = text(&out.stdout);
-    assert!(stdout.contains("not implemented yet"), "{stdout}");
-    assert!(stdout.contains("libtorch OK on Cpu"), "{stdout}");
-}
-
-#[test]
 fn config_file_and_flags_combine() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("rtrl.toml");

@@ -1,44 +1,82 @@
-//! SAC learns the pendulum swing-up: seeded, on CPU, within 20,000 environment steps.
+//! SAC on the pendulum: it learns the swing-up within 20,000 seeded steps on CPU, and a run
+//! resumed from a checkpoint continues exactly as the uninterrupted run.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+use std::sync::Mutex;
+use std::sync::atomic::AtomicBool;
 
 use agent::env::{Env, Pendulum};
-use agent::learn::{Sac, SacConfig, TrainConfig, evaluate, train};
-use tch::Device;
+use agent::learn::{
+    POLICY_FILE, Sac, SacConfig, TrainConfig, TrainEvent, Trainer, evaluate, load_policy,
+};
+use tch::{Device, Tensor};
 
-#[test]
-fn sac_swings_the_pendulum_up_within_20000_steps() {
-    tch::manual_seed(1);
-    let mut env = Pendulum::new(200, 1);
+/// libtorch's random generator is one per process: the tests take turns.
+static TORCH_RNG: Mutex<()> = Mutex::new(());
+
+/// Fresh, seeded networks.
+fn sac(hidden: Vec<i64>) -> Sac {
+    tch::manual_seed(7);
+    let env = Pendulum::new(200, 0);
     let config = SacConfig {
         learning_rate: 1e-3,
         reward_scale: 1.0,
         learn_alpha: true,
-        hidden: vec![64, 64],
+        hidden,
         ..SacConfig::default()
     };
-    let space = env.observation_space();
-    let mut sac = Sac::new(
-        space.float_len(),
+    Sac::new(
+        env.observation_space().float_len(),
         env.action_space().dim,
         config,
         Device::Cpu,
     )
-    .unwrap();
-    let training = TrainConfig {
+    .unwrap()
+}
+
+fn trainer(dir: &Path, hidden: Vec<i64>, config: &TrainConfig) -> Trainer<Pendulum> {
+    Trainer::new(
+        Pendulum::new(200, 1),
+        Pendulum::new(200, 2),
+        sac(hidden),
+        config.clone(),
+        1,
+        dir,
+        BTreeMap::from([("note".to_string(), "test".to_string())]),
+    )
+    .unwrap()
+}
+
+#[test]
+fn sac_swings_the_pendulum_up_within_20000_steps() {
+    let _turn = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let config = TrainConfig {
         steps: 20_000,
         start_steps: 1_000,
+        eval_every: 1_000_000,
         ..TrainConfig::default()
     };
+    let mut trainer = trainer(dir.path(), vec![64, 64], &config);
     let mut returns = Vec::new();
-    train(&mut env, &mut sac, &training, 1, |episode| {
-        returns.push(episode.episode_return);
-    })
-    .unwrap();
+    trainer
+        .run(&AtomicBool::new(false), |event| {
+            if let TrainEvent::Episode(episode) = event {
+                returns.push(episode.episode_return);
+            }
+        })
+        .unwrap();
     assert_eq!(returns.len(), 100, "200-step episodes");
+    // The saved policy, loaded on its own, drives the evaluation.
+    let (policy, file) = load_policy(&dir.path().join(POLICY_FILE), Device::Cpu).unwrap();
+    assert_eq!(file.metadata("note").unwrap(), "test");
     let mut evaluation = Pendulum::new(200, 99);
     let mean: f64 = (0..10)
         .map(|k| {
-            evaluate(&mut evaluation, &sac, Some(100 + k))
+            evaluate(&mut evaluation, |o| policy.act(o), Some(100 + k))
                 .unwrap()
+                .report
                 .episode_return
         })
         .sum::<f64>()
@@ -49,4 +87,75 @@ fn sac_swings_the_pendulum_up_within_20000_steps() {
         mean >= -300.0,
         "mean evaluation return {mean:.0} (random play ≈ {first:.0})"
     );
+}
+
+fn state(trainer: &Trainer<Pendulum>) -> HashMap<String, Tensor> {
+    trainer.sac().state().into_iter().collect()
+}
+
+#[test]
+fn a_resumed_run_makes_exactly_the_updates_of_the_uninterrupted_one() {
+    let _turn = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let config = |steps| TrainConfig {
+        steps,
+        start_steps: 100,
+        checkpoint_every: 400,
+        eval_every: 1_000_000,
+        ..TrainConfig::default()
+    };
+    let straight = tempfile::tempdir().unwrap();
+    let mut whole = trainer(straight.path(), vec![32, 32], &config(600));
+    whole.run(&AtomicBool::new(false), |_| {}).unwrap();
+
+    let interrupted = tempfile::tempdir().unwrap();
+    let mut first = trainer(interrupted.path(), vec![32, 32], &config(400));
+    first.run(&AtomicBool::new(false), |_| {}).unwrap();
+    assert_eq!(first.counters().env_steps, 400);
+    drop(first);
+    let mut resumed = Trainer::resume(
+        Pendulum::new(200, 1),
+        Pendulum::new(200, 2),
+        sac(vec![32, 32]),
+        config(600),
+        1,
+        interrupted.path(),
+        BTreeMap::new(),
+    )
+    .unwrap();
+    assert_eq!(resumed.counters().updates, 300);
+    resumed.run(&AtomicBool::new(false), |_| {}).unwrap();
+
+    let (a, b) = (state(&whole), state(&resumed));
+    assert_eq!(a.len(), b.len());
+    assert_eq!(resumed.counters().updates, whole.counters().updates);
+    for (name, tensor) in &a {
+        assert!(tensor.equal(&b[name]), "{name} differs after resuming");
+    }
+
+    // Another network shape, and a damaged file, are refused with the reason.
+    let wrong = Trainer::resume(
+        Pendulum::new(200, 1),
+        Pendulum::new(200, 2),
+        sac(vec![16]),
+        config(600),
+        1,
+        interrupted.path(),
+        BTreeMap::new(),
+    );
+    let message = wrong.err().unwrap().to_string();
+    assert!(message.contains("hidden layers [32, 32]"), "{message}");
+    let learner = interrupted.path().join("checkpoint/learner.safetensors");
+    let bytes = std::fs::read(&learner).unwrap();
+    std::fs::write(&learner, &bytes[..bytes.len() - 100]).unwrap();
+    let corrupt = Trainer::resume(
+        Pendulum::new(200, 1),
+        Pendulum::new(200, 2),
+        sac(vec![32, 32]),
+        config(600),
+        1,
+        interrupted.path(),
+        BTreeMap::new(),
+    );
+    let message = corrupt.err().unwrap().to_string();
+    assert!(message.contains("truncated or corrupt"), "{message}");
 }

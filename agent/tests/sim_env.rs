@@ -2,17 +2,13 @@
 //! are the progress along the track's demonstration, determinism.
 
 use agent::env::sim::RacingSettings;
-use agent::env::{Env, Pipeline, RealTimeConfig, SimConfig, SimEnv, Step};
+use agent::env::{Env, Pipeline, SimConfig, SimEnv, Step};
 use reward::EpisodeEnd;
 use tracks::Autopilot;
 
 fn env(pipeline: Pipeline, action_delay: usize) -> SimEnv {
     let settings = RacingSettings {
         pipeline,
-        timing: RealTimeConfig {
-            ep_max_length: 2000,
-            ..RealTimeConfig::default()
-        },
         ..RacingSettings::default()
     };
     let config = SimConfig {
@@ -118,14 +114,11 @@ fn the_same_seed_gives_the_same_episode_and_episodes_are_truncated() {
     let y = run(&mut b, &actions);
     assert_eq!(x, y);
 
-    let settings = RacingSettings {
-        timing: RealTimeConfig {
-            ep_max_length: 20,
-            ..RealTimeConfig::default()
-        },
-        ..RacingSettings::default()
+    let config = SimConfig {
+        ep_max_length: 20,
+        ..SimConfig::default()
     };
-    let mut short = SimEnv::new(&SimConfig::default(), &settings, 0).unwrap();
+    let mut short = SimEnv::new(&config, &RacingSettings::default(), 0).unwrap();
     short.reset(None).unwrap();
     let steps: Vec<bool> = (0..20)
         .map(|_| short.step(&[1.0, 0.0, 0.0]).unwrap().truncated)

@@ -35,10 +35,14 @@ pub struct SimConfig {
     /// Steps from choosing an action to the world applying it (1: as in the live loop, where a
     /// step's observation is captured before its action is chosen).
     pub action_delay: usize,
-    /// Largest sideways offset of a seeded start, metres.
+    /// Largest sideways offset of a seeded start, metres (each episode a different start, so
+    /// that evaluation laps differ and the policy does not learn one line by heart).
     pub start_lateral: f64,
     /// Largest heading error of a seeded start, degrees.
     pub start_heading: f64,
+    /// Steps after which an episode is truncated. Longer than the live loop's 1000 because a
+    /// learner's first laps of `classic` take 60–80 s (1200–1600 steps at 20 Hz).
+    pub ep_max_length: usize,
 }
 
 impl Default for SimConfig {
@@ -48,8 +52,9 @@ impl Default for SimConfig {
             width: 256,
             height: 128,
             action_delay: 1,
-            start_lateral: 0.0,
-            start_heading: 0.0,
+            start_lateral: 1.0,
+            start_heading: 5.0,
+            ep_max_length: 2000,
         }
     }
 }
@@ -77,6 +82,7 @@ pub struct SimEnv {
     queue: VecDeque<Action>,
     timing: RealTimeConfig,
     action_delay: usize,
+    ep_max_length: usize,
     steps: usize,
     over: bool,
     rng: ChaCha8Rng,
@@ -113,6 +119,7 @@ impl SimEnv {
             queue: VecDeque::with_capacity(config.action_delay + 2),
             timing: settings.timing.clone(),
             action_delay: config.action_delay,
+            ep_max_length: config.ep_max_length,
             steps: 0,
             over: true,
             rng: ChaCha8Rng::seed_from_u64(seed),
@@ -224,7 +231,7 @@ impl Env for SimEnv {
         let reward = self.reward.step(position, telemetry.is_finished());
         self.steps += 1;
         let terminated = reward.end.is_some();
-        let truncated = !terminated && self.steps >= self.timing.ep_max_length;
+        let truncated = !terminated && self.steps >= self.ep_max_length;
         self.over = terminated || truncated;
         Ok(Step {
             observation,

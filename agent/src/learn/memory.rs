@@ -2,6 +2,8 @@
 //! transition ends its episode (no bootstrap); a truncated one keeps its real s′, so episode
 //! boundaries are respected without extra bookkeeping.
 
+use std::collections::HashMap;
+
 use rand::{Rng, RngExt};
 use tch::{Device, Tensor};
 
@@ -89,6 +91,67 @@ impl ReplayMemory {
         self.len = (self.len + 1).min(self.capacity);
     }
 
+    /// The filled part of every array, the fill level and the next slot: what a checkpoint
+    /// saves so that a resumed run samples exactly what the original would have.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let rows = |source: &[f32], width: usize| {
+            Tensor::from_slice(&source[..self.len * width]).view([self.len as i64, width as i64])
+        };
+        vec![
+            (
+                "observations".into(),
+                rows(&self.observations, self.observation_dim),
+            ),
+            ("actions".into(), rows(&self.actions, self.action_dim)),
+            ("rewards".into(), rows(&self.rewards, 1)),
+            (
+                "next_observations".into(),
+                rows(&self.next_observations, self.observation_dim),
+            ),
+            ("terminals".into(), rows(&self.terminals, 1)),
+            (
+                "fill".into(),
+                Tensor::from_slice(&[self.len as i64, self.next as i64]),
+            ),
+        ]
+    }
+
+    /// Restores [`ReplayMemory::state`]; says what does not fit otherwise.
+    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        let fill = saved.get("fill").ok_or("`fill` is missing")?;
+        let (len, next) = (
+            fill.int64_value(&[0]) as usize,
+            fill.int64_value(&[1]) as usize,
+        );
+        if len > self.capacity || next >= self.capacity.max(1) {
+            return Err(format!(
+                "it holds {len} transitions, more than this run's memory_size {}",
+                self.capacity
+            ));
+        }
+        let (o, a) = (self.observation_dim, self.action_dim);
+        for (name, width, target) in [
+            ("observations", o, &mut self.observations),
+            ("actions", a, &mut self.actions),
+            ("rewards", 1, &mut self.rewards),
+            ("next_observations", o, &mut self.next_observations),
+            ("terminals", 1, &mut self.terminals),
+        ] {
+            let rows = saved.get(name).ok_or(format!("`{name}` is missing"))?;
+            if rows.size() != [len as i64, width as i64] {
+                return Err(format!(
+                    "`{name}` has shape {:?}, expected [{len}, {width}]",
+                    rows.size()
+                ));
+            }
+            let values = Vec::<f32>::try_from(rows.flatten(0, -1)).map_err(|e| e.to_string())?;
+            target[..len * width].copy_from_slice(&values);
+        }
+        self.len = len;
+        self.next = next;
+        Ok(())
+    }
+
     /// `size` transitions drawn uniformly (with replacement).
     pub fn sample(&self, size: usize, rng: &mut impl Rng, device: Device) -> Batch {
         assert!(!self.is_empty(), "sampling an empty replay memory");
@@ -145,5 +208,20 @@ mod tests {
             assert_eq!(terminals[i], if r == 4.0 { 1.0 } else { 0.0 });
         }
         assert_eq!(memory.memory_bytes(), 4 * (6 + 3 + 3 + 6 + 3));
+
+        let saved: HashMap<String, Tensor> = memory.state().into_iter().collect();
+        let mut restored = ReplayMemory::new(3, 2, 1);
+        restored.load_state(&saved).unwrap();
+        let mut a = ChaCha8Rng::seed_from_u64(1);
+        let mut b = ChaCha8Rng::seed_from_u64(1);
+        let (x, y) = (
+            memory.sample(8, &mut a, Device::Cpu),
+            restored.sample(8, &mut b, Device::Cpu),
+        );
+        assert!(x.observations.equal(&y.observations) && x.rewards.equal(&y.rewards));
+        let too_small = ReplayMemory::new(2, 2, 1).load_state(&saved).unwrap_err();
+        assert!(too_small.contains("memory_size 2"), "{too_small}");
+        let wider = ReplayMemory::new(3, 5, 1).load_state(&saved).unwrap_err();
+        assert!(wider.contains("observations"), "{wider}");
     }
 }

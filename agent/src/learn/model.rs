@@ -1,8 +1,8 @@
 //! The networks: MLP bodies, the tanh-squashed Gaussian actor and the twin Q critics of SAC
 //! (DESIGN.md §7).
 
-use tch::Tensor;
 use tch::nn::{self, Module};
+use tch::{Device, Tensor};
 
 /// Bounds of the actor's log standard deviation (SAC's reference implementation).
 const LOG_STD_MIN: f64 = -20.0;
@@ -78,6 +78,22 @@ impl Actor {
     /// The policy's mode, tanh(μ): what evaluation and `rtrl run` drive with.
     pub fn deterministic(&self, observation: &Tensor) -> Tensor {
         self.gaussian(observation).0.tanh()
+    }
+
+    /// The action for one observation, sampled or the mode.
+    pub fn act(&self, observation: &[f32], deterministic: bool, device: Device) -> Vec<f32> {
+        tch::no_grad(|| {
+            let input = Tensor::from_slice(observation)
+                .to_device(device)
+                .unsqueeze(0);
+            let action = if deterministic {
+                self.deterministic(&input)
+            } else {
+                self.sample(&input).0
+            };
+            Vec::<f32>::try_from(action.squeeze_dim(0).to_device(Device::Cpu))
+                .expect("a float action vector")
+        })
     }
 }
 

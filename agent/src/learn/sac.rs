@@ -2,14 +2,20 @@
 //! twin Q critics with Polyak-averaged targets, a tanh-Gaussian actor, and a fixed or learned
 //! entropy coefficient α.
 
+use std::collections::HashMap;
+
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
+use super::adam::Adam;
 use super::memory::Batch;
 use super::model::{Actor, QCritic};
 
-/// `[sac]` in the config; defaults are the DCAC paper's (DESIGN.md §7).
+/// `[sac]` in the config; defaults are the DCAC paper's (DESIGN.md §7) except the entropy
+/// coefficient, learned from 0.2 towards the target entropy: the paper's fixed α = 1 suits its
+/// MuJoCo rewards, while a racing step earns about 0.15 (0.75 scaled), so a fixed bonus of that
+/// size would outweigh driving.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SacConfig {
@@ -31,6 +37,24 @@ pub struct SacConfig {
     pub batch_size: usize,
 }
 
+impl SacConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.batch_size == 0 || self.hidden.iter().any(|&width| width <= 0) {
+            return Err("[sac] batch_size and every hidden width must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.tau) {
+            return Err(format!(
+                "[sac] gamma = {} and tau = {} must lie in [0, 1]",
+                self.gamma, self.tau
+            ));
+        }
+        if self.alpha <= 0.0 || self.learning_rate <= 0.0 {
+            return Err("[sac] alpha and learning_rate must be positive".into());
+        }
+        Ok(())
+    }
+}
+
 impl Default for SacConfig {
     fn default() -> Self {
         Self {
@@ -38,8 +62,8 @@ impl Default for SacConfig {
             gamma: 0.99,
             tau: 0.005,
             reward_scale: 5.0,
-            alpha: 1.0,
-            learn_alpha: false,
+            alpha: 0.2,
+            learn_alpha: true,
             target_entropy: None,
             hidden: vec![256, 256],
             batch_size: 256,
@@ -63,15 +87,15 @@ pub struct Sac {
     device: Device,
     actor_store: nn::VarStore,
     actor: Actor,
-    actor_optimizer: nn::Optimizer,
+    actor_optimizer: Adam,
     critic_store: nn::VarStore,
     critics: [QCritic; 2],
-    critic_optimizer: nn::Optimizer,
+    critic_optimizer: Adam,
     target_store: nn::VarStore,
     targets: [QCritic; 2],
     alpha_store: nn::VarStore,
     log_alpha: Tensor,
-    alpha_optimizer: nn::Optimizer,
+    alpha_optimizer: Adam,
     target_entropy: f64,
 }
 
@@ -80,10 +104,6 @@ fn twin(path: &nn::Path, observation: i64, action: i64, hidden: &[i64]) -> [QCri
         QCritic::new(&(path / "q1"), observation, action, hidden),
         QCritic::new(&(path / "q2"), observation, action, hidden),
     ]
-}
-
-fn adam(store: &nn::VarStore, learning_rate: f64) -> Result<nn::Optimizer, tch::TchError> {
-    nn::Adam::default().build(store, learning_rate)
 }
 
 impl Sac {
@@ -109,9 +129,9 @@ impl Sac {
             nn::Init::Const(config.alpha.max(1e-8).ln()),
         );
         Ok(Self {
-            actor_optimizer: adam(&actor_store, config.learning_rate)?,
-            critic_optimizer: adam(&critic_store, config.learning_rate)?,
-            alpha_optimizer: adam(&alpha_store, config.learning_rate)?,
+            actor_optimizer: Adam::new(&actor_store, config.learning_rate),
+            critic_optimizer: Adam::new(&critic_store, config.learning_rate),
+            alpha_optimizer: Adam::new(&alpha_store, config.learning_rate),
             target_entropy: config.target_entropy.unwrap_or(-(action_dim as f64)),
             config,
             device,
@@ -140,18 +160,7 @@ impl Sac {
 
     /// The action for one observation: sampled while exploring, the mode when evaluating.
     pub fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32> {
-        tch::no_grad(|| {
-            let input = Tensor::from_slice(observation)
-                .to_device(self.device)
-                .unsqueeze(0);
-            let action = if deterministic {
-                self.actor.deterministic(&input)
-            } else {
-                self.actor.sample(&input).0
-            };
-            Vec::<f32>::try_from(action.squeeze_dim(0).to_device(Device::Cpu))
-                .expect("a float action vector")
-        })
+        self.actor.act(observation, deterministic, self.device)
     }
 
     /// min_j Q_j(s, a) of a pair of critics.
@@ -220,13 +229,117 @@ impl Sac {
         });
     }
 
-    /// Every variable store, named, for checkpoints.
-    pub fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
+    /// Every network, target, α and optimiser moment, named: what a checkpoint saves.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut state = Vec::new();
+        for (prefix, store) in self.stores() {
+            for (name, tensor) in store.variables() {
+                state.push((format!("{prefix}.{name}"), tensor));
+            }
+        }
+        for (prefix, optimizer) in self.optimizers() {
+            state.extend(optimizer.state(&format!("adam.{prefix}.")));
+        }
+        state
+    }
+
+    /// Restores [`Sac::state`]; names the first tensor that is missing or of another shape.
+    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        for (prefix, store) in self.stores() {
+            load_store(store, &format!("{prefix}."), saved)?;
+        }
+        for (prefix, optimizer) in self.optimizers_mut() {
+            optimizer.load_state(&format!("adam.{prefix}."), saved)?;
+        }
+        Ok(())
+    }
+
+    /// The actor's weights alone: what `rtrl run` needs.
+    pub fn policy_state(&self) -> Vec<(String, Tensor)> {
+        self.actor_store.variables().into_iter().collect()
+    }
+
+    fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
         [
             ("actor", &self.actor_store),
             ("critic", &self.critic_store),
             ("target", &self.target_store),
             ("alpha", &self.alpha_store),
         ]
+    }
+
+    fn optimizers(&self) -> [(&'static str, &Adam); 3] {
+        [
+            ("actor", &self.actor_optimizer),
+            ("critic", &self.critic_optimizer),
+            ("alpha", &self.alpha_optimizer),
+        ]
+    }
+
+    fn optimizers_mut(&mut self) -> [(&'static str, &mut Adam); 3] {
+        [
+            ("actor", &mut self.actor_optimizer),
+            ("critic", &mut self.critic_optimizer),
+            ("alpha", &mut self.alpha_optimizer),
+        ]
+    }
+}
+
+/// Copies `saved[prefix + name]` into each variable of `store`; names the first tensor that is
+/// missing or of another shape.
+fn load_store(
+    store: &nn::VarStore,
+    prefix: &str,
+    saved: &HashMap<String, Tensor>,
+) -> Result<(), String> {
+    for (name, mut tensor) in store.variables() {
+        let key = format!("{prefix}{name}");
+        let value = saved.get(&key).ok_or_else(|| format!("{key} is missing"))?;
+        if value.size() != tensor.size() {
+            return Err(format!(
+                "{key} has shape {:?}, this network {:?}",
+                value.size(),
+                tensor.size()
+            ));
+        }
+        tch::no_grad(|| tensor.copy_(value));
+    }
+    Ok(())
+}
+
+/// A trained actor on its own, loaded from [`Sac::policy_state`]'s tensors.
+pub struct Policy {
+    _store: nn::VarStore,
+    actor: Actor,
+    device: Device,
+}
+
+impl Policy {
+    pub fn new(
+        observation_dim: usize,
+        action_dim: usize,
+        hidden: &[i64],
+        weights: &HashMap<String, Tensor>,
+        device: Device,
+    ) -> Result<Self, String> {
+        let mut store = nn::VarStore::new(device);
+        let actor = Actor::new(
+            &(store.root() / "actor"),
+            observation_dim as i64,
+            hidden,
+            action_dim as i64,
+        );
+        load_store(&store, "", weights)?;
+        store.freeze();
+        Ok(Self {
+            _store: store,
+            actor,
+            device,
+        })
+    }
+
+    /// tanh(μ(s)): the policy's mode.
+    pub fn act(&self, observation: &[f32]) -> Vec<f32> {
+        self.actor.act(observation, true, self.device)
     }
 }

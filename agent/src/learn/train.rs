@@ -1,141 +1,537 @@
-//! The training loop over any turn-based env: random actions first, then one SAC update per
-//! environment step (or the configured ratio), evaluation episodes with the deterministic
-//! policy, a report per episode.
+//! The training loop over any turn-based env: random actions first, then SAC updates at the
+//! configured ratio per environment step, evaluation episodes with the deterministic policy,
+//! checkpoints, and a report per episode and per N updates.
+//!
+//! Every training episode k starts from seeds derived from (seed, k) — the env's reset, the
+//! sampling generator and libtorch's — so a run resumed from a checkpoint taken between episodes
+//! repeats exactly what the uninterrupted run would have done, on CPU.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use tch::Device;
 
+use super::checkpoint::{self, CheckpointError, TensorFile};
 use super::memory::ReplayMemory;
-use super::sac::{Sac, UpdateReport};
+use super::sac::{Policy, Sac, SacConfig, UpdateReport};
 use crate::env::{Env, EnvError};
 
 /// `[train]` in the config.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
-    /// Environment steps in all.
+    /// The budget: training ends with the episode during which this many env steps are reached.
     pub steps: usize,
-    /// Steps of uniformly random actions before the first update.
+    /// Steps of uniformly random actions before the first update (the paper's 10,000 is
+    /// twice what the synthetic track needs).
     pub start_steps: usize,
     /// Gradient updates per environment step once training has started.
     pub updates_per_step: f64,
     /// Transitions the replay memory keeps.
     pub memory_size: usize,
+    /// Env steps between evaluations (taken at the next episode end).
+    pub eval_every: usize,
+    /// Deterministic episodes per evaluation.
+    pub eval_episodes: usize,
+    /// Deterministic episodes of the final evaluation of the saved policy.
+    pub final_eval_episodes: usize,
+    /// Env steps between checkpoints (taken at the next episode end; also at the end).
+    pub checkpoint_every: usize,
+    /// Updates averaged into one line of `updates.jsonl`.
+    pub report_every: usize,
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.memory_size == 0 || self.report_every == 0 {
+            return Err("[train] memory_size and report_every must be positive".into());
+        }
+        if !(self.updates_per_step >= 0.0 && self.updates_per_step.is_finite()) {
+            return Err(format!(
+                "[train] updates_per_step = {} must be a number ≥ 0",
+                self.updates_per_step
+            ));
+        }
+        if self.eval_every == 0 || self.checkpoint_every == 0 {
+            return Err("[train] eval_every and checkpoint_every must be positive".into());
+        }
+        Ok(())
+    }
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
-            steps: 200_000,
-            start_steps: 10_000,
+            steps: 100_000,
+            start_steps: 5_000,
             updates_per_step: 1.0,
             memory_size: 1_000_000,
+            eval_every: 10_000,
+            eval_episodes: 1,
+            final_eval_episodes: 10,
+            checkpoint_every: 25_000,
+            report_every: 1_000,
         }
     }
 }
 
 /// How one episode went.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeReport {
     pub episode: u64,
-    /// Environment steps taken so far (training steps only).
+    /// Training env steps taken so far (at the end of this episode).
     pub env_steps: u64,
     pub updates: u64,
     pub episode_return: f64,
     pub length: usize,
+    /// Reached the finish (racing envs).
+    pub finished: bool,
     pub lap_time: Option<f64>,
     /// Driven with the deterministic policy, not learned from.
     pub evaluation: bool,
-    /// The last update's losses, once training has started.
-    pub last_update: Option<UpdateReport>,
+    /// Seconds of training (all sessions of a resumed run) when the episode ended.
+    pub wall_seconds: f64,
 }
 
-/// Runs one episode with the deterministic policy.
+/// An episode driven by a fixed policy, with the positions it went through (racing envs).
+#[derive(Clone, Debug, Default)]
+pub struct Evaluation {
+    pub report: EpisodeReport,
+    pub positions: Vec<[f64; 3]>,
+}
+
+/// Runs one episode choosing actions with `act`.
 pub fn evaluate<E: Env>(
     env: &mut E,
-    sac: &Sac,
+    mut act: impl FnMut(&[f32]) -> Vec<f32>,
     seed: Option<u64>,
-) -> Result<EpisodeReport, EnvError> {
-    let (mut observation, _) = env.reset(seed)?;
-    let mut report = EpisodeReport {
-        evaluation: true,
-        ..EpisodeReport::default()
+) -> Result<Evaluation, EnvError> {
+    let (mut observation, info) = env.reset(seed)?;
+    let mut evaluation = Evaluation {
+        report: EpisodeReport {
+            evaluation: true,
+            ..EpisodeReport::default()
+        },
+        positions: info.position.into_iter().collect(),
     };
     loop {
-        let step = env.step(&sac.act(&observation.floats, true))?;
+        let step = env.step(&act(&observation.floats))?;
+        let report = &mut evaluation.report;
         report.episode_return += step.reward;
         report.length += 1;
         report.lap_time = step.info.lap_time;
+        report.finished = step.info.end == Some(reward::EpisodeEnd::Finished);
+        evaluation.positions.extend(step.info.position);
         if step.done() {
-            return Ok(report);
+            return Ok(evaluation);
         }
         observation = step.observation;
     }
 }
 
-/// Trains `sac` on `env` for `config.steps` steps; `on_episode` hears about every episode.
-pub fn train<E: Env>(
-    env: &mut E,
-    sac: &mut Sac,
-    config: &TrainConfig,
+/// The mean of the updates since the last report, with the rates since then.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    pub updates: u64,
+    pub env_steps: u64,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha: f64,
+    pub entropy: f64,
+    pub updates_per_second: f64,
+    pub env_steps_per_second: f64,
+    pub wall_seconds: f64,
+}
+
+/// Progress counters, saved in checkpoints.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    pub env_steps: u64,
+    pub updates: u64,
+    /// Training episodes begun.
+    pub episodes: u64,
+    /// Fraction of an update owed by `updates_per_step` < 1.
+    pub owed_updates: f64,
+    pub wall_seconds: f64,
+    pub next_eval: u64,
+    pub next_checkpoint: u64,
+}
+
+/// What the loop tells its caller.
+pub enum TrainEvent<'a> {
+    Episode(&'a EpisodeReport),
+    Evaluation(&'a [Evaluation]),
+    Updates(&'a UpdateStats),
+    Checkpoint(&'a Path),
+}
+
+/// The run folder's files.
+pub const POLICY_FILE: &str = "policy.safetensors";
+const LEARNER_FILE: &str = "checkpoint/learner.safetensors";
+const MEMORY_FILE: &str = "checkpoint/memory.safetensors";
+const COUNTERS_KEY: &str = "rtrl.counters";
+const SAC_KEY: &str = "rtrl.sac";
+/// Metadata of a policy file: `PolicyShape` as JSON.
+pub const POLICY_KEY: &str = "rtrl.policy";
+/// Seeds of evaluation episodes start here (training episodes use small ones).
+const EVAL_SEED: u64 = 1 << 40;
+
+/// What a policy file needs to rebuild its actor.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyShape {
+    pub observation_dim: usize,
+    pub action_dim: usize,
+    pub hidden: Vec<i64>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+}
+
+/// The seed of everything random in training episode `episode` (SplitMix64 of the pair).
+fn episode_seed(seed: u64, episode: u64) -> u64 {
+    let mut z = seed ^ episode.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    (z ^ (z >> 31)) & (EVAL_SEED - 1)
+}
+
+pub struct Trainer<E: Env> {
+    env: E,
+    eval_env: E,
+    sac: Sac,
+    memory: ReplayMemory,
+    config: TrainConfig,
     seed: u64,
-    mut on_episode: impl FnMut(&EpisodeReport),
-) -> Result<(), EnvError> {
-    let space = env.observation_space();
-    if space.images.is_some() {
-        return Err(EnvError::Setup(
-            "SAC here takes float observations; use pipeline = \"lidar\"".into(),
-        ));
-    }
-    let action_dim = env.action_space().dim;
-    let mut memory = ReplayMemory::new(config.memory_size, space.float_len(), action_dim);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let (mut observation, _) = env.reset(Some(seed))?;
-    let mut report = EpisodeReport::default();
-    let mut owed_updates = 0.0;
-    for step_index in 0..config.steps {
-        let action: Vec<f32> = if step_index < config.start_steps {
-            (0..action_dim)
-                .map(|_| rng.random_range(-1.0..=1.0))
-                .collect()
-        } else {
-            sac.act(&observation.floats, false)
-        };
-        let step = env.step(&action)?;
-        memory.push(
-            &observation.floats,
-            &action,
-            step.reward,
-            &step.observation.floats,
-            step.terminated,
+    counters: Counters,
+    /// The run folder: checkpoints, the policy and the reports go here.
+    dir: PathBuf,
+    /// Written into every checkpoint and policy file (the caller's config, for instance).
+    metadata: BTreeMap<String, String>,
+}
+
+impl<E: Env> Trainer<E> {
+    pub fn new(
+        env: E,
+        eval_env: E,
+        sac: Sac,
+        config: TrainConfig,
+        seed: u64,
+        dir: &Path,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<Self, TrainError> {
+        let space = env.observation_space();
+        if space.images.is_some() {
+            return Err(EnvError::Setup(
+                "SAC here takes float observations; use pipeline = \"lidar\"".into(),
+            )
+            .into());
+        }
+        let memory = ReplayMemory::new(
+            config.memory_size,
+            space.float_len(),
+            env.action_space().dim,
         );
-        report.env_steps += 1;
-        report.episode_return += step.reward;
-        report.length += 1;
-        report.lap_time = step.info.lap_time;
-        if step_index >= config.start_steps {
-            owed_updates += config.updates_per_step;
-            while owed_updates >= 1.0 {
-                let batch = memory.sample(sac.config().batch_size, &mut rng, sac.device());
-                report.last_update = Some(sac.update(&batch));
-                report.updates += 1;
-                owed_updates -= 1.0;
+        let counters = Counters {
+            next_eval: config.eval_every as u64,
+            next_checkpoint: config.checkpoint_every as u64,
+            ..Counters::default()
+        };
+        Ok(Self {
+            env,
+            eval_env,
+            sac,
+            memory,
+            config,
+            seed,
+            counters,
+            dir: dir.into(),
+            metadata,
+        })
+    }
+
+    /// Continues the run saved in `dir` (its learner, memory and counters); `sac` must have the
+    /// saved run's shapes. The budget and schedule are `config`'s.
+    pub fn resume(
+        env: E,
+        eval_env: E,
+        sac: Sac,
+        config: TrainConfig,
+        seed: u64,
+        dir: &Path,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<Self, TrainError> {
+        let mut trainer = Self::new(env, eval_env, sac, config, seed, dir, metadata)?;
+        let learner = TensorFile::read(&dir.join(LEARNER_FILE))?;
+        let saved_sac: SacConfig = parse_json(&learner, SAC_KEY)?;
+        if saved_sac.hidden != trainer.sac.config().hidden {
+            return Err(learner
+                .mismatch(format!(
+                    "its networks have hidden layers {:?}, this config {:?}",
+                    saved_sac.hidden,
+                    trainer.sac.config().hidden
+                ))
+                .into());
+        }
+        trainer.counters = parse_json(&learner, COUNTERS_KEY)?;
+        trainer
+            .sac
+            .load_state(&learner.tensors)
+            .map_err(|reason| learner.mismatch(reason))?;
+        let memory = TensorFile::read(&dir.join(MEMORY_FILE))?;
+        trainer
+            .memory
+            .load_state(&memory.tensors)
+            .map_err(|reason| memory.mismatch(reason))?;
+        let memory_counters: Counters = parse_json(&memory, COUNTERS_KEY)?;
+        if memory_counters != trainer.counters {
+            return Err(memory
+                .mismatch(format!(
+                    "saved at env step {}, the learner at {}: the checkpoint is from two runs",
+                    memory_counters.env_steps, trainer.counters.env_steps
+                ))
+                .into());
+        }
+        Ok(trainer)
+    }
+
+    pub fn sac(&self) -> &Sac {
+        &self.sac
+    }
+
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    pub fn memory(&self) -> &ReplayMemory {
+        &self.memory
+    }
+
+    /// Trains until the budget is reached or `stop` is raised; checkpoints on the way and at
+    /// the end. `on_event` hears about episodes, evaluations, update reports and checkpoints.
+    pub fn run(
+        &mut self,
+        stop: &AtomicBool,
+        mut on_event: impl FnMut(TrainEvent<'_>),
+    ) -> Result<(), TrainError> {
+        let session = Instant::now();
+        let wall_before = self.counters.wall_seconds;
+        let mut last_report = (
+            Instant::now(),
+            self.counters.updates,
+            self.counters.env_steps,
+        );
+        let mut pending = Vec::new();
+        let report_every = self.config.report_every.max(1);
+        while self.counters.env_steps < self.config.steps as u64 && !stop.load(Ordering::Relaxed) {
+            let report = self.train_episode(
+                stop,
+                |sac_report, counters| {
+                    pending.push(sac_report);
+                    if pending.len() >= report_every {
+                        let stats = summarize(&pending, counters, &mut last_report);
+                        pending.clear();
+                        on_event(TrainEvent::Updates(&stats));
+                    }
+                },
+                session,
+                wall_before,
+            )?;
+            on_event(TrainEvent::Episode(&report));
+            if self.counters.env_steps >= self.counters.next_eval {
+                self.counters.next_eval += self.config.eval_every as u64;
+                let evaluations = self.evaluate(self.config.eval_episodes)?;
+                on_event(TrainEvent::Evaluation(&evaluations));
+            }
+            if self.counters.env_steps >= self.counters.next_checkpoint {
+                self.counters.next_checkpoint += self.config.checkpoint_every as u64;
+                self.save()?;
+                on_event(TrainEvent::Checkpoint(&self.dir));
             }
         }
-        observation = if step.done() {
-            on_episode(&report);
-            report = EpisodeReport {
-                episode: report.episode + 1,
-                env_steps: report.env_steps,
-                updates: report.updates,
-                last_update: report.last_update,
-                ..EpisodeReport::default()
-            };
-            env.reset(None)?.0
-        } else {
-            step.observation
-        };
+        self.save()?;
+        on_event(TrainEvent::Checkpoint(&self.dir));
+        Ok(())
     }
-    Ok(())
+
+    /// One training episode from a seeded reset; `on_update` hears about every update.
+    fn train_episode(
+        &mut self,
+        stop: &AtomicBool,
+        mut on_update: impl FnMut(UpdateReport, &Counters),
+        session: Instant,
+        wall_before: f64,
+    ) -> Result<EpisodeReport, EnvError> {
+        let episode = self.counters.episodes;
+        self.counters.episodes += 1;
+        let seed = episode_seed(self.seed, episode);
+        tch::manual_seed(seed as i64);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let action_dim = self.env.action_space().dim;
+        let (mut observation, _) = self.env.reset(Some(seed))?;
+        let mut report = EpisodeReport {
+            episode,
+            ..EpisodeReport::default()
+        };
+        loop {
+            let exploring = self.counters.env_steps < self.config.start_steps as u64;
+            let action: Vec<f32> = if exploring {
+                (0..action_dim)
+                    .map(|_| rng.random_range(-1.0..=1.0))
+                    .collect()
+            } else {
+                self.sac.act(&observation.floats, false)
+            };
+            let step = self.env.step(&action)?;
+            self.memory.push(
+                &observation.floats,
+                &action,
+                step.reward,
+                &step.observation.floats,
+                step.terminated,
+            );
+            self.counters.env_steps += 1;
+            report.episode_return += step.reward;
+            report.length += 1;
+            report.lap_time = step.info.lap_time;
+            report.finished = step.info.end == Some(reward::EpisodeEnd::Finished);
+            if !exploring {
+                self.counters.owed_updates += self.config.updates_per_step;
+                while self.counters.owed_updates >= 1.0 {
+                    let batch = self.memory.sample(
+                        self.sac.config().batch_size,
+                        &mut rng,
+                        self.sac.device(),
+                    );
+                    let update = self.sac.update(&batch);
+                    self.counters.updates += 1;
+                    self.counters.owed_updates -= 1.0;
+                    self.counters.wall_seconds = wall_before + session.elapsed().as_secs_f64();
+                    on_update(update, &self.counters);
+                }
+            }
+            if step.done() || stop.load(Ordering::Relaxed) {
+                break;
+            }
+            observation = step.observation;
+        }
+        self.counters.wall_seconds = wall_before + session.elapsed().as_secs_f64();
+        report.env_steps = self.counters.env_steps;
+        report.updates = self.counters.updates;
+        report.wall_seconds = self.counters.wall_seconds;
+        Ok(report)
+    }
+
+    /// `episodes` deterministic episodes on the evaluation env, seeded apart from training.
+    pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<Evaluation>, EnvError> {
+        (0..episodes as u64)
+            .map(|k| {
+                let sac = &self.sac;
+                let mut evaluation = evaluate(
+                    &mut self.eval_env,
+                    |observation| sac.act(observation, true),
+                    Some(EVAL_SEED + k),
+                )?;
+                let report = &mut evaluation.report;
+                report.episode = k;
+                report.env_steps = self.counters.env_steps;
+                report.updates = self.counters.updates;
+                report.wall_seconds = self.counters.wall_seconds;
+                Ok(evaluation)
+            })
+            .collect()
+    }
+
+    /// Writes the policy file and the checkpoint (learner, then memory), each atomically.
+    pub fn save(&self) -> Result<(), CheckpointError> {
+        let counters = serde_json::to_string(&self.counters).expect("plain data");
+        let mut metadata = self.metadata.clone();
+        metadata.insert(COUNTERS_KEY.into(), counters);
+        let shape = PolicyShape {
+            observation_dim: self.env.observation_space().float_len(),
+            action_dim: self.env.action_space().dim,
+            hidden: self.sac.config().hidden.clone(),
+        };
+        let mut policy_metadata = metadata.clone();
+        policy_metadata.insert(
+            POLICY_KEY.into(),
+            serde_json::to_string(&shape).expect("plain data"),
+        );
+        checkpoint::write(
+            &self.dir.join(POLICY_FILE),
+            &self.sac.policy_state(),
+            policy_metadata,
+        )?;
+        let mut learner_metadata = metadata.clone();
+        learner_metadata.insert(
+            SAC_KEY.into(),
+            serde_json::to_string(self.sac.config()).expect("plain data"),
+        );
+        checkpoint::write(
+            &self.dir.join(LEARNER_FILE),
+            &self.sac.state(),
+            learner_metadata,
+        )?;
+        checkpoint::write(&self.dir.join(MEMORY_FILE), &self.memory.state(), metadata)
+    }
+}
+
+/// The actor of a policy file written by a training run, and the file's metadata.
+pub fn load_policy(path: &Path, device: Device) -> Result<(Policy, TensorFile), CheckpointError> {
+    let file = TensorFile::read(path)?;
+    let shape: PolicyShape = parse_json(&file, POLICY_KEY)?;
+    let policy = Policy::new(
+        shape.observation_dim,
+        shape.action_dim,
+        &shape.hidden,
+        &file.tensors,
+        device,
+    )
+    .map_err(|reason| file.mismatch(reason))?;
+    Ok((policy, file))
+}
+
+/// A metadata entry parsed from JSON, or a clear error.
+pub fn parse_json<T: serde::de::DeserializeOwned>(
+    file: &TensorFile,
+    key: &str,
+) -> Result<T, CheckpointError> {
+    serde_json::from_str(file.metadata(key)?)
+        .map_err(|e| file.mismatch(format!("its `{key}` entry does not parse: {e}")))
+}
+
+fn summarize(
+    reports: &[UpdateReport],
+    counters: &Counters,
+    last: &mut (Instant, u64, u64),
+) -> UpdateStats {
+    let n = reports.len().max(1) as f64;
+    let mean = |f: fn(&UpdateReport) -> f64| reports.iter().map(f).sum::<f64>() / n;
+    let seconds = last.0.elapsed().as_secs_f64().max(1e-9);
+    let stats = UpdateStats {
+        updates: counters.updates,
+        env_steps: counters.env_steps,
+        critic_loss: mean(|r| r.critic_loss),
+        actor_loss: mean(|r| r.actor_loss),
+        alpha: mean(|r| r.alpha),
+        entropy: mean(|r| r.entropy),
+        updates_per_second: (counters.updates - last.1) as f64 / seconds,
+        env_steps_per_second: (counters.env_steps - last.2) as f64 / seconds,
+        wall_seconds: counters.wall_seconds,
+    };
+    *last = (Instant::now(), counters.updates, counters.env_steps);
+    stats
 }

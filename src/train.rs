@@ -1,0 +1,487 @@
+//! `rtrl train` (SAC on the synthetic env, a run folder with checkpoints and reports) and
+//! `rtrl run` (drive a saved policy and print its laps).
+
+use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use agent::env::{Env, LiveRacing, RealTimeEnv, SimEnv};
+use agent::learn::checkpoint::write_atomically;
+use agent::learn::{
+    EpisodeReport, Evaluation, POLICY_FILE, Policy, Sac, TrainEvent, Trainer, evaluate, load_policy,
+};
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use tracks::{Autopilot, CarParams, Track, World};
+
+use crate::config::Config;
+
+/// Metadata key of the training config in checkpoint and policy files.
+const CONFIG_KEY: &str = "rtrl.config";
+pub const EPISODES_FILE: &str = "episodes.jsonl";
+pub const UPDATES_FILE: &str = "updates.jsonl";
+pub const BEST_LAP_FILE: &str = "best_lap.json";
+pub const SUMMARY_FILE: &str = "summary.json";
+const CONFIG_FILE: &str = "config.toml";
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Run folder [default: runs/sac-TRACK-seedSEED, numbered when taken].
+    #[arg(long, conflicts_with = "resume")]
+    out: Option<PathBuf>,
+    /// Continue the run in DIR from its last checkpoint, with its config (--steps may raise
+    /// the budget).
+    #[arg(long, value_name = "DIR")]
+    resume: Option<PathBuf>,
+    /// Overrides `[train] steps`: the budget in env steps.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Overrides `[sim] track`.
+    #[arg(long)]
+    track: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// A policy file (`policy.safetensors` of a run folder, or the folder).
+    #[arg(long)]
+    policy: PathBuf,
+    /// Laps to drive.
+    #[arg(long, default_value_t = 1)]
+    episodes: usize,
+    /// Overrides the training config's `[sim] track`.
+    #[arg(long)]
+    track: Option<String>,
+    /// Drive the live game (this machine's `[live]` config) instead of the synthetic env.
+    #[arg(long)]
+    live: bool,
+    /// One JSON object per lap, then the summary.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Laps driven by a fixed policy.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LapSummary {
+    pub track: String,
+    pub laps: usize,
+    pub finished: usize,
+    /// Mean lap time of the finished laps, seconds.
+    pub mean_lap_time: Option<f64>,
+    pub best_lap_time: Option<f64>,
+    /// The track's limit lap time (grip-limited speed profile), seconds: synthetic tracks.
+    pub limit_lap_time: Option<f64>,
+    /// mean_lap_time / limit_lap_time.
+    pub limit_ratio: Option<f64>,
+    /// Seconds of training until the first finished episode (training runs only).
+    pub first_finish_seconds: Option<f64>,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub wall_seconds: f64,
+}
+
+impl LapSummary {
+    fn new(track: &str, reports: &[EpisodeReport]) -> Self {
+        let laps: Vec<f64> = reports
+            .iter()
+            .filter_map(|r| r.lap_time.filter(|_| r.finished))
+            .collect();
+        let limit_lap_time = limit_lap_time(track);
+        let mean = (!laps.is_empty()).then(|| laps.iter().sum::<f64>() / laps.len() as f64);
+        Self {
+            track: track.into(),
+            laps: reports.len(),
+            finished: laps.len(),
+            mean_lap_time: mean,
+            best_lap_time: laps.iter().copied().reduce(f64::min),
+            limit_lap_time,
+            limit_ratio: mean.zip(limit_lap_time).map(|(m, limit)| m / limit),
+            ..Self::default()
+        }
+    }
+
+    fn line(&self) -> String {
+        let Some(mean) = self.mean_lap_time else {
+            return format!("0/{} laps of {} finished", self.laps, self.track);
+        };
+        let laps = format!(
+            "{}/{} laps of {} finished, mean {mean:.2} s, best {:.2} s",
+            self.finished,
+            self.laps,
+            self.track,
+            self.best_lap_time.unwrap_or(mean)
+        );
+        match self.limit_ratio.zip(self.limit_lap_time) {
+            Some((ratio, limit)) => {
+                format!("{laps}; mean = {ratio:.3} × the limit lap ({limit:.2} s)")
+            }
+            None => laps,
+        }
+    }
+}
+
+/// The grip-limited lap time of a synthetic track (`rtrl sim --info`); none for a game map.
+fn limit_lap_time(track: &str) -> Option<f64> {
+    let track = Arc::new(Track::find(track).ok()?);
+    Some(
+        Autopilot::new(&World::new(track, CarParams::default()))
+            .profile()
+            .lap_time,
+    )
+}
+
+pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
+    let (dir, mut config) = match &args.resume {
+        Some(dir) => {
+            let path = dir.join(CONFIG_FILE);
+            (
+                dir.clone(),
+                Config::load(&path).context("resuming: the run's config")?,
+            )
+        }
+        None => (run_folder(args.out.as_deref(), config)?, config.clone()),
+    };
+    if let Some(steps) = args.steps {
+        config.train.steps = steps;
+    }
+    if let Some(track) = &args.track {
+        anyhow::ensure!(
+            args.resume.is_none(),
+            "--track cannot change a resumed run's track"
+        );
+        config.sim.track = track.clone();
+    }
+    let device = config.device.resolve().context("choosing the device")?;
+    tch::manual_seed(config.seed as i64);
+    let racing = config.racing();
+    let env = SimEnv::new(&config.sim, &racing, config.seed)?;
+    let eval_env = SimEnv::new(&config.sim, &racing, config.seed.wrapping_add(1))?;
+    let observation_dim = env.observation_space().float_len();
+    let sac = Sac::new(
+        observation_dim,
+        env.action_space().dim,
+        config.sac.clone(),
+        device,
+    )?;
+    let metadata = BTreeMap::from([(CONFIG_KEY.to_string(), config.to_toml())]);
+    let mut trainer = match &args.resume {
+        Some(_) => Trainer::resume(
+            env,
+            eval_env,
+            sac,
+            config.train.clone(),
+            config.seed,
+            &dir,
+            metadata,
+        )?,
+        None => {
+            write_atomically(&dir.join(CONFIG_FILE), config.to_toml().as_bytes())?;
+            Trainer::new(
+                env,
+                eval_env,
+                sac,
+                config.train.clone(),
+                config.seed,
+                &dir,
+                metadata,
+            )?
+        }
+    };
+    println!(
+        "rtrl train: SAC on {} ({:?} observation, {observation_dim} floats), {} env steps on {device:?}, run folder {}",
+        config.sim.track,
+        config.pipeline,
+        config.train.steps,
+        dir.display()
+    );
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let handler_stop = stop.clone();
+    ctrlc::set_handler(move || handler_stop.store(true, Ordering::Relaxed))
+        .context("installing the Ctrl-C handler")?;
+    let mut log = RunLog::open(&dir)?;
+    let bar = ProgressBar::new(config.train.steps as u64).with_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_position(trainer.counters().env_steps);
+    let mut failure = None;
+    trainer.run(&stop, |event| {
+        if let Err(error) = log.record(&event, &bar) {
+            failure.get_or_insert(error);
+        }
+    })?;
+    bar.finish_and_clear();
+    if let Some(error) = failure {
+        return Err(error.context("writing the run's reports"));
+    }
+    if stop.load(Ordering::Relaxed) {
+        println!(
+            "stopped at env step {}; checkpoint saved: continue with `rtrl train --resume {}`",
+            trainer.counters().env_steps,
+            dir.display()
+        );
+        return Ok(());
+    }
+    let final_laps = trainer.evaluate(config.train.final_eval_episodes)?;
+    let reports: Vec<EpisodeReport> = final_laps.iter().map(|e| e.report.clone()).collect();
+    log.record(&TrainEvent::Evaluation(&final_laps), &bar)?;
+    let counters = trainer.counters();
+    let summary = LapSummary {
+        first_finish_seconds: log.first_finish_seconds,
+        env_steps: counters.env_steps,
+        updates: counters.updates,
+        wall_seconds: counters.wall_seconds,
+        ..LapSummary::new(&config.sim.track, &reports)
+    };
+    write_atomically(
+        &dir.join(SUMMARY_FILE),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
+    println!("final evaluation: {}", summary.line());
+    match summary.first_finish_seconds {
+        Some(seconds) => println!("first finish after {:.1} min of training", seconds / 60.0),
+        None => println!("no episode reached the finish"),
+    }
+    println!(
+        "{} env steps, {} updates in {:.1} min. Policy: {} (drive it: rtrl run --policy {}; curves: rtrl plot {})",
+        counters.env_steps,
+        counters.updates,
+        counters.wall_seconds / 60.0,
+        dir.join(POLICY_FILE).display(),
+        dir.display(),
+        dir.display()
+    );
+    Ok(())
+}
+
+/// `--out`, or `runs/sac-TRACK-seedSEED` with `-2`, `-3`… when taken.
+fn run_folder(out: Option<&Path>, config: &Config) -> anyhow::Result<PathBuf> {
+    if let Some(out) = out {
+        anyhow::ensure!(
+            !out.join(CONFIG_FILE).exists(),
+            "{} already holds a run: continue it with --resume, or choose another --out",
+            out.display()
+        );
+        return Ok(out.into());
+    }
+    let base = format!("runs/sac-{}-seed{}", config.sim.track, config.seed);
+    let taken = |path: &Path| path.exists();
+    let mut dir = PathBuf::from(&base);
+    let mut k = 2;
+    while taken(&dir) {
+        dir = PathBuf::from(format!("{base}-{k}"));
+        k += 1;
+    }
+    Ok(dir)
+}
+
+/// The run's report files and what the progress bar shows.
+struct RunLog {
+    dir: PathBuf,
+    episodes: BufWriter<File>,
+    updates: BufWriter<File>,
+    first_finish_seconds: Option<f64>,
+    best_lap: Option<f64>,
+    last_return: f64,
+    updates_per_second: f64,
+}
+
+fn append(path: &Path) -> anyhow::Result<BufWriter<File>> {
+    let file = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    Ok(BufWriter::new(file))
+}
+
+impl RunLog {
+    fn open(dir: &Path) -> anyhow::Result<Self> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let best_lap = std::fs::read(dir.join(BEST_LAP_FILE))
+            .ok()
+            .and_then(|bytes| serde_json::from_slice::<BestLap>(&bytes).ok())
+            .map(|lap| lap.lap_time);
+        // A resumed run keeps its first finish.
+        let first_finish_seconds = std::fs::read_to_string(dir.join(EPISODES_FILE))
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|line| serde_json::from_str::<EpisodeReport>(line).ok())
+            .find(|report| report.finished && !report.evaluation)
+            .map(|report| report.wall_seconds);
+        Ok(Self {
+            episodes: append(&dir.join(EPISODES_FILE))?,
+            updates: append(&dir.join(UPDATES_FILE))?,
+            dir: dir.into(),
+            first_finish_seconds,
+            best_lap,
+            last_return: 0.0,
+            updates_per_second: 0.0,
+        })
+    }
+
+    fn record(&mut self, event: &TrainEvent<'_>, bar: &ProgressBar) -> anyhow::Result<()> {
+        match event {
+            TrainEvent::Episode(report) => {
+                writeln!(self.episodes, "{}", serde_json::to_string(report)?)?;
+                self.episodes.flush()?;
+                self.last_return = report.episode_return;
+                if report.finished && self.first_finish_seconds.is_none() {
+                    self.first_finish_seconds = Some(report.wall_seconds);
+                    bar.suspend(|| {
+                        println!(
+                            "first finish: episode {} after {:.1} min, lap {:.2} s",
+                            report.episode,
+                            report.wall_seconds / 60.0,
+                            report.lap_time.unwrap_or(f64::NAN)
+                        )
+                    });
+                }
+                bar.set_position(report.env_steps);
+            }
+            TrainEvent::Evaluation(evaluations) => {
+                for evaluation in evaluations.iter() {
+                    writeln!(
+                        self.episodes,
+                        "{}",
+                        serde_json::to_string(&evaluation.report)?
+                    )?;
+                    let r = &evaluation.report;
+                    let outcome = match (r.finished, r.lap_time) {
+                        (true, Some(lap)) => format!("lap {lap:.2} s"),
+                        _ => format!("no finish ({} steps)", r.length),
+                    };
+                    bar.suspend(|| {
+                        println!(
+                            "evaluation at step {}: return {:.1}, {outcome}",
+                            r.env_steps, r.episode_return
+                        )
+                    });
+                }
+                self.best_lap(evaluations)?;
+                self.episodes.flush()?;
+            }
+            TrainEvent::Updates(stats) => {
+                writeln!(self.updates, "{}", serde_json::to_string(stats)?)?;
+                self.updates_per_second = stats.updates_per_second;
+            }
+            TrainEvent::Checkpoint(_) => {
+                self.episodes.flush()?;
+                self.updates.flush()?;
+            }
+        }
+        bar.set_message(format!(
+            "return {:.1}  best eval lap {}  {:.0} updates/s",
+            self.last_return,
+            self.best_lap
+                .map_or("-".into(), |lap| format!("{lap:.2} s")),
+            self.updates_per_second
+        ));
+        Ok(())
+    }
+
+    /// Keeps the fastest finished evaluation lap's line for `rtrl plot`.
+    fn best_lap(&mut self, evaluations: &[Evaluation]) -> anyhow::Result<()> {
+        for evaluation in evaluations {
+            let r = &evaluation.report;
+            let Some(lap) = r.lap_time.filter(|_| r.finished) else {
+                continue;
+            };
+            if self.best_lap.is_none_or(|best| lap < best) {
+                self.best_lap = Some(lap);
+                let best = BestLap {
+                    lap_time: lap,
+                    env_steps: r.env_steps,
+                    positions: evaluation.positions.iter().map(|p| [p[0], p[2]]).collect(),
+                };
+                write_atomically(
+                    &self.dir.join(BEST_LAP_FILE),
+                    serde_json::to_string(&best)?.as_bytes(),
+                )?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The fastest evaluation lap of a run: its time and the car's ground-plane line.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct BestLap {
+    pub lap_time: f64,
+    pub env_steps: u64,
+    /// `[x, z]` world metres, one per step.
+    pub positions: Vec<[f64; 2]>,
+}
+
+/// Drives a saved policy: the observation settings are the policy's own training config; the
+/// device, `[live]` and `[keyboard]` are this machine's (`--config`, flags).
+pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
+    let path = if args.policy.is_dir() {
+        args.policy.join(POLICY_FILE)
+    } else {
+        args.policy.clone()
+    };
+    let device = local.device.resolve().context("choosing the device")?;
+    let (policy, file) = load_policy(&path, device)?;
+    let mut config = Config::parse(file.metadata(CONFIG_KEY)?)
+        .with_context(|| format!("the training config stored in {}", path.display()))?;
+    if let Some(track) = &args.track {
+        config.sim.track = track.clone();
+    }
+    let reports = if args.live {
+        let racing = config.racing();
+        let interface = LiveRacing::connect(&local.live, &racing, &local.keyboard)?;
+        let mut env = RealTimeEnv::new(interface, racing.timing.clone())?;
+        drive(&mut env, &policy, &args)?
+    } else {
+        let mut env = SimEnv::new(&config.sim, &config.racing(), config.seed)?;
+        drive(&mut env, &policy, &args)?
+    };
+    let track = if args.live {
+        &local.live.track
+    } else {
+        &config.sim.track
+    };
+    let summary = LapSummary::new(track, &reports);
+    if args.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        println!("{}", summary.line());
+    }
+    Ok(())
+}
+
+fn drive<E: Env>(
+    env: &mut E,
+    policy: &Policy,
+    args: &RunArgs,
+) -> anyhow::Result<Vec<EpisodeReport>> {
+    (0..args.episodes)
+        .map(|k| {
+            let mut report = evaluate(env, |o| policy.act(o), Some(k as u64))?.report;
+            report.episode = k as u64;
+            if args.json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!(
+                    "lap {}: {} (return {:.1}, {} steps)",
+                    k + 1,
+                    match (report.finished, report.lap_time) {
+                        (true, Some(lap)) => format!("finished in {lap:.2} s"),
+                        _ => "did not finish".into(),
+                    },
+                    report.episode_return,
+                    report.length
+                );
+            }
+            Ok(report)
+        })
+        .collect()
+}

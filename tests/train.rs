@@ -1,0 +1,141 @@
+//! `rtrl train`, `rtrl run` and `rtrl plot` end to end on a small budget: the run folder and its
+//! reports, a resumed run, a policy driven on its own, and clear errors for bad files.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn rtrl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rtrl"))
+        .args(args)
+        .output()
+        .expect("rtrl runs")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+fn lines(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|line| serde_json::from_str(line).unwrap())
+        .collect()
+}
+
+const SMALL_RUN: &str = "seed = 3
+[sac]
+hidden = [64, 64]
+batch_size = 64
+[train]
+steps = 1500
+start_steps = 500
+eval_every = 1000
+checkpoint_every = 1000
+final_eval_episodes = 2
+report_every = 100
+";
+
+#[test]
+fn train_writes_a_run_that_resumes_runs_and_plots() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("small.toml");
+    std::fs::write(&config, SMALL_RUN).unwrap();
+    let run = dir.path().join("run");
+    let (config, run_arg) = (config.to_str().unwrap(), run.to_str().unwrap());
+    let out = rtrl(&[
+        "--config", config, "--device", "cpu", "train", "--out", run_arg,
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    assert!(stdout.contains("rtrl train: SAC on classic"), "{stdout}");
+    assert!(stdout.contains("final evaluation:"), "{stdout}");
+    assert!(stdout.contains("rtrl run --policy"), "{stdout}");
+
+    let episodes = lines(&run.join("episodes.jsonl"));
+    let trained = episodes.iter().filter(|e| e["evaluation"] == false).count();
+    let evaluated = episodes.iter().filter(|e| e["evaluation"] == true).count();
+    assert!(trained >= 3, "{trained} training episodes");
+    assert_eq!(
+        evaluated,
+        1 + 2,
+        "one evaluation at 1000 steps, the final two"
+    );
+    let last_step = episodes
+        .iter()
+        .map(|e| e["env_steps"].as_u64().unwrap())
+        .max()
+        .unwrap();
+    assert!(last_step >= 1500, "{last_step}");
+    let updates = lines(&run.join("updates.jsonl"));
+    assert!(updates.len() >= 9, "a report every 100 updates");
+    assert!(
+        updates
+            .iter()
+            .all(|u| u["critic_loss"].as_f64().unwrap().is_finite())
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["laps"], 2);
+    assert!((summary["limit_lap_time"].as_f64().unwrap() - 45.66).abs() < 0.01);
+
+    // A second `train` into the same folder is refused; --resume continues it.
+    let again = rtrl(&["--config", config, "train", "--out", run_arg]);
+    assert!(!again.status.success());
+    assert!(
+        text(&again.stderr).contains("--resume"),
+        "{}",
+        text(&again.stderr)
+    );
+    let resumed = rtrl(&[
+        "--device", "cpu", "train", "--resume", run_arg, "--steps", "2500",
+    ]);
+    assert!(resumed.status.success(), "{}", text(&resumed.stderr));
+    let after = lines(&run.join("episodes.jsonl"));
+    assert!(after.len() > episodes.len());
+    assert!(
+        after
+            .iter()
+            .any(|e| e["env_steps"].as_u64().unwrap() >= 2500)
+    );
+
+    // The policy drives on its own, with the observation settings it was trained with.
+    let driven = rtrl(&[
+        "--device",
+        "cpu",
+        "run",
+        "--policy",
+        run_arg,
+        "--episodes",
+        "2",
+        "--json",
+    ]);
+    assert!(driven.status.success(), "{}", text(&driven.stderr));
+    let printed: Vec<serde_json::Value> = text(&driven.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(printed.len(), 3, "two laps and the summary");
+    assert_eq!(printed[2]["laps"], 2);
+    assert!(printed[0]["length"].as_u64().unwrap() > 0);
+
+    let plotted = rtrl(&["plot", run_arg]);
+    assert!(plotted.status.success(), "{}", text(&plotted.stderr));
+    let png = image::open(run.join("learning.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (1200, 800));
+
+    // Damaged and foreign files get a clear error.
+    let policy = run.join("policy.safetensors");
+    let bytes = std::fs::read(&policy).unwrap();
+    std::fs::write(&policy, &bytes[..bytes.len() / 3]).unwrap();
+    let broken = rtrl(&["run", "--policy", policy.to_str().unwrap()]);
+    assert!(!broken.status.success());
+    assert!(
+        text(&broken.stderr).contains("truncated or corrupt"),
+        "{}",
+        text(&broken.stderr)
+    );
+    let foreign = rtrl(&["run", "--policy", run.join("config.toml").to_str().unwrap()]);
+    assert!(!foreign.status.success());
+    assert!(text(&foreign.stderr).contains("config.toml is not a readable rtrl tensor file"));
+}
