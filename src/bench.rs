@@ -8,10 +8,10 @@ use std::time::{Duration, Instant};
 
 use agent::env::sim::RacingSettings;
 use agent::env::{
-    Benchmarks, Env, EnvError, LiveConfig, LiveRacing, Pipeline, RealTimeEnv, RealTimeInterface,
-    ScriptedWorld, SimEnv, follow_the_gap,
+    Benchmarks, Delays, Env, EnvError, LiveConfig, LiveRacing, ObservationSpace, Pipeline,
+    RealTimeEnv, RealTimeInterface, ScriptedWorld, SimEnv, follow_the_gap,
 };
-use agent::learn::{ReplayMemory, Sac, SacConfig};
+use agent::learn::{Algorithm, LearnerConfig, ReplayMemory, Transition, build_learner};
 use anyhow::Context;
 use capture::WindowError;
 use clap::Args;
@@ -223,47 +223,99 @@ fn bench_sim_env(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Times SAC updates (sampling included) on a memory of random lidar-sized transitions.
+/// Times SAC updates and DCAC updates (K = 4), sampling included, on a memory of random
+/// lidar-sized steps with random delays (ω ∈ 0..2, α ∈ 1..3).
 fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
-    const OBSERVATION: usize = 83;
     const ACTION: usize = 3;
+    const WINDOW: usize = 4;
     let device = config.device.resolve().context("choosing the device")?;
-    tch::manual_seed(config.seed as i64);
-    let sac_config = SacConfig::default();
-    let (batch, hidden) = (sac_config.batch_size, sac_config.hidden.clone());
-    let mut sac = Sac::new(OBSERVATION, ACTION, sac_config, device)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-    let mut memory = ReplayMemory::new(10_000, OBSERVATION, ACTION);
-    let mut random =
-        |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
-    for _ in 0..10_000 {
-        let (observation, action, next) =
-            (random(OBSERVATION), random(ACTION), random(OBSERVATION));
-        memory.push(&observation, &action, f64::from(action[0]), &next, false);
-    }
-    let mut rng = ChaCha8Rng::seed_from_u64(config.seed + 1);
-    for _ in 0..20 {
-        sac.update(&memory.sample(batch, &mut rng, device));
-    }
-    let started = Instant::now();
-    for _ in 0..args.updates {
-        sac.update(&memory.sample(batch, &mut rng, device));
-    }
-    let per_second = args.updates as f64 / started.elapsed().as_secs_f64();
-    if args.json {
-        println!(
-            "{}",
-            json!({"learn": "sac", "observation": OBSERVATION, "action": ACTION, "batch": batch,
-                   "hidden": hidden, "device": format!("{device:?}"), "updates": args.updates,
-                   "updates_per_second": per_second})
-        );
-    } else {
-        println!(
-            "SAC update ({OBSERVATION} → {hidden:?}, batch {batch}) on {device:?}: {per_second:.0} \
-             updates/s"
-        );
+    // The lidar observation (83 floats); for DCAC plus a delayed env's 4-action buffer and
+    // one-hot ω and κ, as DelayedEnv lays it out.
+    let lidar = ObservationSpace::floats(&[("speed", 1), ("lidar", 76), ("actions", 6)]);
+    let delayed = lidar
+        .clone()
+        .and("actions", WINDOW * ACTION)
+        .and("omega", 3)
+        .and("kappa", 4);
+    // The same settings as benches/update_pytorch.py: fixed α = 1.
+    let base = LearnerConfig {
+        alpha: 1.0,
+        learn_alpha: false,
+        ..LearnerConfig::default()
+    };
+    for (algorithm, space) in [(Algorithm::Sac, lidar), (Algorithm::Dcac, delayed)] {
+        tch::manual_seed(config.seed as i64);
+        let learner_config = LearnerConfig {
+            algorithm,
+            ..base.clone()
+        };
+        let (batch, hidden) = (learner_config.batch_size, learner_config.hidden.clone());
+        let mut learner =
+            build_learner(&space, ACTION, learner_config, device).map_err(anyhow::Error::msg)?;
+        let memory = random_memory(space.float_len(), ACTION, config.seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed + 1);
+        for _ in 0..20 {
+            learner.update(&memory, &mut rng);
+        }
+        let started = Instant::now();
+        for _ in 0..args.updates {
+            learner.update(&memory, &mut rng);
+        }
+        let per_second = args.updates as f64 / started.elapsed().as_secs_f64();
+        let name = format!("{algorithm:?}").to_lowercase();
+        let window = if algorithm == Algorithm::Dcac {
+            WINDOW
+        } else {
+            1
+        };
+        if args.json {
+            println!(
+                "{}",
+                json!({"learn": name, "observation": space.float_len(), "action": ACTION,
+                       "window": window, "batch": batch, "hidden": hidden,
+                       "device": format!("{device:?}"), "updates": args.updates,
+                       "updates_per_second": per_second})
+            );
+        } else {
+            println!(
+                "{name} update ({} → {hidden:?}, batch {batch}, window {window}) on {device:?}: \
+                 {per_second:.0} updates/s",
+                space.float_len()
+            );
+        }
     }
     Ok(())
+}
+
+/// 10,000 random steps in episodes of 200, with random delays.
+fn random_memory(observation_dim: usize, action_dim: usize, seed: u64) -> ReplayMemory {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut memory = ReplayMemory::new(10_000, observation_dim, action_dim);
+    let random = |n: usize, rng: &mut ChaCha8Rng| -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
+    };
+    for k in 0..10_000 {
+        let (observation, action, next) = (
+            random(observation_dim, &mut rng),
+            random(action_dim, &mut rng),
+            random(observation_dim, &mut rng),
+        );
+        let delays = Delays {
+            omega: rng.random_range(0..=2),
+            alpha: rng.random_range(1..=3),
+            kappa: 0,
+        };
+        memory.push(&Transition {
+            observation: &observation,
+            action: &action,
+            reward: f64::from(action[0]),
+            next_observation: &next,
+            terminal: false,
+            end: k % 200 == 199,
+            delays: Some(delays),
+        });
+    }
+    memory
 }
 
 /// `rtrl sim` as a child process, killed (by PID) when dropped.

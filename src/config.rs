@@ -6,7 +6,7 @@ use std::path::Path;
 use agent::device::DeviceChoice;
 use agent::env::sim::RacingSettings;
 use agent::env::{DelayConfig, LiveConfig, Pipeline, RealTimeConfig, SimConfig};
-use agent::learn::{SacConfig, TrainConfig};
+use agent::learn::{LearnerConfig, TrainConfig};
 use anyhow::Context;
 use capture::{LidarConfig, StackConfig};
 use control::KeyboardConfig;
@@ -40,8 +40,9 @@ pub struct Config {
     pub reward: RewardConfig,
     /// Keys of the keyboard controller.
     pub keyboard: KeyboardConfig,
-    /// The learner: networks, learning rate, discount, entropy, batch.
-    pub sac: SacConfig,
+    /// The learner: algorithm (sac, rtac, dcac), networks, learning rate, discount, entropy,
+    /// batch.
+    pub learner: LearnerConfig,
     /// The training run: budget, random steps first, update ratio, memory, evaluation,
     /// checkpoints, reports.
     pub train: TrainConfig,
@@ -58,7 +59,7 @@ impl Config {
     pub fn parse(text: &str) -> anyhow::Result<Self> {
         let config: Self = toml::from_str(text)?;
         config.real_time.validate()?;
-        config.sac.validate().map_err(anyhow::Error::msg)?;
+        config.learner.validate().map_err(anyhow::Error::msg)?;
         config.train.validate().map_err(anyhow::Error::msg)?;
         Ok(config)
     }
@@ -105,7 +106,8 @@ mod tests {
         config.live.profile = agent::env::LiveProfile::Trackmania;
         config.live.path = Some("maps/a.path.json".into());
         config.delays.action = agent::env::DelayLaw::Uniform { low: 0, high: 2 };
-        config.sac.hidden = vec![64];
+        config.learner.hidden = vec![64];
+        config.learner.algorithm = agent::learn::Algorithm::Dcac;
         config.train.steps = 5;
         assert_eq!(Config::parse(&config.to_toml()).unwrap(), config);
     }

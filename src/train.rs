@@ -8,10 +8,12 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use agent::env::{Env, LiveRacing, RealTimeEnv, SimEnv};
+use agent::env::{DelayedEnv, Env, LiveRacing, Pendulum, RealTimeEnv, SimEnv};
 use agent::learn::checkpoint::write_atomically;
+use agent::learn::{Algorithm, TrainEnv};
 use agent::learn::{
-    EpisodeReport, Evaluation, POLICY_FILE, Policy, Sac, TrainEvent, Trainer, evaluate, load_policy,
+    EpisodeReport, Evaluation, POLICY_FILE, Policy, TrainEvent, Trainer, build_learner, evaluate,
+    load_policy,
 };
 use anyhow::Context;
 use clap::Args;
@@ -31,7 +33,7 @@ const CONFIG_FILE: &str = "config.toml";
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
-    /// Run folder [default: runs/sac-TRACK-seedSEED, numbered when taken].
+    /// Run folder [default: runs/ALGORITHM-TRACK-seedSEED, numbered when taken].
     #[arg(long, conflicts_with = "resume")]
     out: Option<PathBuf>,
     /// Continue the run in DIR from its last checkpoint, with its config (--steps may raise
@@ -44,6 +46,15 @@ pub struct TrainArgs {
     /// Overrides `[sim] track`.
     #[arg(long)]
     track: Option<String>,
+    /// Overrides `[learner] algorithm`: sac, rtac or dcac.
+    #[arg(long)]
+    algorithm: Option<Algorithm>,
+    /// Overrides `[train] env`: sim or pendulum.
+    #[arg(long)]
+    env: Option<TrainEnv>,
+    /// Sets `[train] delayed`: random delays from `[delays]` (DelayedEnv).
+    #[arg(long)]
+    delayed: bool,
 }
 
 #[derive(Args, Debug)]
@@ -70,6 +81,8 @@ pub struct RunArgs {
 pub struct LapSummary {
     pub track: String,
     pub laps: usize,
+    /// Mean return of the episodes.
+    pub mean_return: f64,
     pub finished: usize,
     /// Mean lap time of the finished laps, seconds.
     pub mean_lap_time: Option<f64>,
@@ -96,6 +109,8 @@ impl LapSummary {
         Self {
             track: track.into(),
             laps: reports.len(),
+            mean_return: reports.iter().map(|r| r.episode_return).sum::<f64>()
+                / reports.len().max(1) as f64,
             finished: laps.len(),
             mean_lap_time: mean,
             best_lap_time: laps.iter().copied().reduce(f64::min),
@@ -107,7 +122,10 @@ impl LapSummary {
 
     fn line(&self) -> String {
         let Some(mean) = self.mean_lap_time else {
-            return format!("0/{} laps of {} finished", self.laps, self.track);
+            return format!(
+                "{} episodes of {}, mean return {:.1}, none finished",
+                self.laps, self.track, self.mean_return
+            );
         };
         let laps = format!(
             "{}/{} laps of {} finished, mean {mean:.2} s, best {:.2} s",
@@ -149,31 +167,40 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     if let Some(steps) = args.steps {
         config.train.steps = steps;
     }
+    let changes_the_run =
+        args.track.is_some() || args.algorithm.is_some() || args.env.is_some() || args.delayed;
+    anyhow::ensure!(
+        args.resume.is_none() || !changes_the_run,
+        "--track, --algorithm, --env and --delayed cannot change a resumed run"
+    );
     if let Some(track) = &args.track {
-        anyhow::ensure!(
-            args.resume.is_none(),
-            "--track cannot change a resumed run's track"
-        );
         config.sim.track = track.clone();
     }
+    if let Some(algorithm) = args.algorithm {
+        config.learner.algorithm = algorithm;
+    }
+    if let Some(env) = args.env {
+        config.train.env = env;
+    }
+    config.train.delayed |= args.delayed;
     let device = config.device.resolve().context("choosing the device")?;
     tch::manual_seed(config.seed as i64);
-    let racing = config.racing();
-    let env = SimEnv::new(&config.sim, &racing, config.seed)?;
-    let eval_env = SimEnv::new(&config.sim, &racing, config.seed.wrapping_add(1))?;
-    let observation_dim = env.observation_space().float_len();
-    let sac = Sac::new(
-        observation_dim,
+    let env = make_env(&config, config.seed)?;
+    let eval_env = make_env(&evaluation_config(&config), config.seed.wrapping_add(1))?;
+    let space = env.observation_space();
+    let learner = build_learner(
+        &space,
         env.action_space().dim,
-        config.sac.clone(),
+        config.learner.clone(),
         device,
-    )?;
+    )
+    .map_err(anyhow::Error::msg)?;
     let metadata = BTreeMap::from([(CONFIG_KEY.to_string(), config.to_toml())]);
     let mut trainer = match &args.resume {
         Some(_) => Trainer::resume(
             env,
             eval_env,
-            sac,
+            learner,
             config.train.clone(),
             config.seed,
             &dir,
@@ -184,7 +211,7 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
             Trainer::new(
                 env,
                 eval_env,
-                sac,
+                learner,
                 config.train.clone(),
                 config.seed,
                 &dir,
@@ -193,9 +220,9 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
         }
     };
     println!(
-        "rtrl train: SAC on {} ({:?} observation, {observation_dim} floats), {} env steps on {device:?}, run folder {}",
-        config.sim.track,
-        config.pipeline,
+        "rtrl train: {} on {} (observation: {space}), {} env steps on {device:?}, run folder {}",
+        algorithm_name(config.learner.algorithm),
+        env_name(&config),
         config.train.steps,
         dir.display()
     );
@@ -238,7 +265,7 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
         env_steps: counters.env_steps,
         updates: counters.updates,
         wall_seconds: counters.wall_seconds,
-        ..LapSummary::new(&config.sim.track, &reports)
+        ..LapSummary::new(&env_name(&config), &reports)
     };
     write_atomically(
         &dir.join(SUMMARY_FILE),
@@ -261,7 +288,52 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `--out`, or `runs/sac-TRACK-seedSEED` with `-2`, `-3`… when taken.
+/// The env of the config: SimEnv (lidar or images) or the pendulum, delayed or not.
+fn make_env(config: &Config, seed: u64) -> anyhow::Result<Box<dyn Env>> {
+    let env: Box<dyn Env> = match config.train.env {
+        TrainEnv::Sim => Box::new(SimEnv::new(&config.sim, &config.racing(), seed)?),
+        TrainEnv::Pendulum => Box::new(Pendulum::new(PENDULUM_STEPS, seed)),
+    };
+    Ok(if config.train.delayed {
+        Box::new(DelayedEnv::new(env, config.delays.clone(), seed)?)
+    } else {
+        env
+    })
+}
+
+/// The config of evaluation laps: starts spread by `[train] eval_start_*`.
+fn evaluation_config(config: &Config) -> Config {
+    let mut evaluation = config.clone();
+    evaluation.sim.start_lateral = config.train.eval_start_lateral;
+    evaluation.sim.start_heading = config.train.eval_start_heading;
+    evaluation
+}
+
+/// Pendulum-v1's episode length.
+const PENDULUM_STEPS: usize = 200;
+
+/// The track, or `pendulum`, and ` (delayed)`.
+fn env_name(config: &Config) -> String {
+    let world = match config.train.env {
+        TrainEnv::Sim => config.sim.track.clone(),
+        TrainEnv::Pendulum => "pendulum".into(),
+    };
+    if config.train.delayed {
+        format!("{world} (delayed)")
+    } else {
+        world
+    }
+}
+
+fn algorithm_name(algorithm: Algorithm) -> &'static str {
+    match algorithm {
+        Algorithm::Sac => "SAC",
+        Algorithm::Rtac => "RTAC",
+        Algorithm::Dcac => "DCAC",
+    }
+}
+
+/// `--out`, or `runs/ALGORITHM-TRACK-seedSEED` with `-2`, `-3`… when taken.
 fn run_folder(out: Option<&Path>, config: &Config) -> anyhow::Result<PathBuf> {
     if let Some(out) = out {
         anyhow::ensure!(
@@ -271,7 +343,16 @@ fn run_folder(out: Option<&Path>, config: &Config) -> anyhow::Result<PathBuf> {
         );
         return Ok(out.into());
     }
-    let base = format!("runs/sac-{}-seed{}", config.sim.track, config.seed);
+    let world = match config.train.env {
+        TrainEnv::Sim => config.sim.track.as_str(),
+        TrainEnv::Pendulum => "pendulum",
+    };
+    let delayed = if config.train.delayed { "-delayed" } else { "" };
+    let base = format!(
+        "runs/{}-{world}{delayed}-seed{}",
+        algorithm_name(config.learner.algorithm).to_lowercase(),
+        config.seed
+    );
     let taken = |path: &Path| path.exists();
     let mut dir = PathBuf::from(&base);
     let mut k = 2;
@@ -441,15 +522,15 @@ pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
         let mut env = RealTimeEnv::new(interface, racing.timing.clone())?;
         drive(&mut env, &policy, &args)?
     } else {
-        let mut env = SimEnv::new(&config.sim, &config.racing(), config.seed)?;
+        let mut env = make_env(&evaluation_config(&config), config.seed)?;
         drive(&mut env, &policy, &args)?
     };
     let track = if args.live {
-        &local.live.track
+        local.live.track.clone()
     } else {
-        &config.sim.track
+        env_name(&config)
     };
-    let summary = LapSummary::new(track, &reports);
+    let summary = LapSummary::new(&track, &reports);
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {

@@ -24,7 +24,7 @@ fn lines(path: &Path) -> Vec<serde_json::Value> {
 }
 
 const SMALL_RUN: &str = "seed = 3
-[sac]
+[learner]
 hidden = [64, 64]
 batch_size = 64
 [train]

@@ -8,7 +8,8 @@ use std::sync::atomic::AtomicBool;
 
 use agent::env::{Env, Pendulum};
 use agent::learn::{
-    POLICY_FILE, Sac, SacConfig, TrainConfig, TrainEvent, Trainer, evaluate, load_policy,
+    Learner, LearnerConfig, POLICY_FILE, Sac, TrainConfig, TrainEvent, Trainer, evaluate,
+    load_policy,
 };
 use tch::{Device, Tensor};
 
@@ -16,23 +17,25 @@ use tch::{Device, Tensor};
 static TORCH_RNG: Mutex<()> = Mutex::new(());
 
 /// Fresh, seeded networks.
-fn sac(hidden: Vec<i64>) -> Sac {
+fn sac(hidden: Vec<i64>) -> Box<dyn Learner> {
     tch::manual_seed(7);
     let env = Pendulum::new(200, 0);
-    let config = SacConfig {
+    let config = LearnerConfig {
         learning_rate: 1e-3,
         reward_scale: 1.0,
         learn_alpha: true,
         hidden,
-        ..SacConfig::default()
+        ..LearnerConfig::default()
     };
-    Sac::new(
-        env.observation_space().float_len(),
-        env.action_space().dim,
-        config,
-        Device::Cpu,
+    Box::new(
+        Sac::new(
+            env.observation_space().float_len(),
+            env.action_space().dim,
+            config,
+            Device::Cpu,
+        )
+        .unwrap(),
     )
-    .unwrap()
 }
 
 fn trainer(dir: &Path, hidden: Vec<i64>, config: &TrainConfig) -> Trainer<Pendulum> {
@@ -90,7 +93,7 @@ fn sac_swings_the_pendulum_up_within_20000_steps() {
 }
 
 fn state(trainer: &Trainer<Pendulum>) -> HashMap<String, Tensor> {
-    trainer.sac().state().into_iter().collect()
+    trainer.learner().state().into_iter().collect()
 }
 
 #[test]

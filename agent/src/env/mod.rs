@@ -105,6 +105,20 @@ impl ObservationSpace {
         }
         None
     }
+
+    /// Offset and length of the last segment called `name` (a delayed env's action buffer
+    /// comes after the inner env's).
+    pub fn last_segment(&self, name: &str) -> Option<(usize, usize)> {
+        let mut offset = 0;
+        let mut found = None;
+        for segment in &self.segments {
+            if segment.name == name {
+                found = Some((offset, segment.len));
+            }
+            offset += segment.len;
+        }
+        found
+    }
 }
 
 impl fmt::Display for ObservationSpace {
@@ -203,6 +217,22 @@ pub trait Env {
     fn reset(&mut self, seed: Option<u64>) -> Result<(Observation, Info), EnvError>;
     /// Applies `action` (in `[-1, 1]^dim`) for one time step.
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError>;
+}
+
+/// An env chosen at run time (`rtrl train --env … --delayed`).
+impl<E: Env + ?Sized> Env for Box<E> {
+    fn observation_space(&self) -> ObservationSpace {
+        (**self).observation_space()
+    }
+    fn action_space(&self) -> ActionSpace {
+        (**self).action_space()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
+        (**self).reset(seed)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
+        (**self).step(action)
+    }
 }
 
 /// Checks an action's length against the space.

@@ -35,8 +35,7 @@ pub struct SimConfig {
     /// Steps from choosing an action to the world applying it (1: as in the live loop, where a
     /// step's observation is captured before its action is chosen).
     pub action_delay: usize,
-    /// Largest sideways offset of a seeded start, metres (each episode a different start, so
-    /// that evaluation laps differ and the policy does not learn one line by heart).
+    /// Largest sideways offset of a seeded start, metres.
     pub start_lateral: f64,
     /// Largest heading error of a seeded start, degrees.
     pub start_heading: f64,
@@ -52,8 +51,8 @@ impl Default for SimConfig {
             width: 256,
             height: 128,
             action_delay: 1,
-            start_lateral: 1.0,
-            start_heading: 5.0,
+            start_lateral: 0.0,
+            start_heading: 0.0,
             ep_max_length: 2000,
         }
     }

@@ -3,7 +3,15 @@
 //! their buffers that were chosen from x₀ on are resampled with the current policy (giving
 //! x*ᵢ), which is only sound while those actions cannot have influenced what xᵢ shows.
 
-use tch::{Kind, Tensor};
+use std::collections::HashMap;
+
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor};
+
+use super::learner::{Algorithm, Learner, LearnerConfig, Networks, UpdateReport};
+use super::memory::{ReplayMemory, Windows};
+use super::model::VCritic;
+use crate::env::ObservationSpace;
 
 /// Def. 11–12, the longest valid sub-trajectory: state i (1 ≤ i ≤ K) shows nothing of the
 /// actions resampled from x₀ on when ωᵢ + αᵢ ≥ i, and belongs to x₀'s episode when no
@@ -73,6 +81,205 @@ impl SoftTarget {
     }
 }
 
+/// Where the resampled actions sit in an observation: its last action buffer, oldest first.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BufferLayout {
+    /// First float of the buffer.
+    pub offset: usize,
+    /// Actions it holds.
+    pub len: usize,
+    pub action_dim: usize,
+}
+
+impl BufferLayout {
+    /// The last segment named `actions` of `space` (a delayed env's buffer comes after the
+    /// inner env's).
+    pub fn find(space: &ObservationSpace, action_dim: usize) -> Option<Self> {
+        let (offset, floats) = space.last_segment("actions")?;
+        (action_dim > 0 && floats % action_dim == 0 && floats > 0).then_some(Self {
+            offset,
+            len: floats / action_dim,
+            action_dim,
+        })
+    }
+
+    /// `x` (`[B, obs]`) with its newest `newest.len()` buffered actions replaced by `newest`
+    /// (each `[B, act]`, oldest first).
+    pub fn replace_newest(&self, x: &Tensor, newest: &[Tensor]) -> Tensor {
+        let start = (self.offset + (self.len - newest.len()) * self.action_dim) as i64;
+        let end = (self.offset + self.len * self.action_dim) as i64;
+        let width = x.size()[1];
+        let mut parts = vec![x.narrow(1, 0, start)];
+        parts.extend(newest.iter().map(Tensor::shallow_clone));
+        parts.push(x.narrow(1, end, width - end));
+        Tensor::cat(&parts, 1)
+    }
+}
+
+/// RTAC and DCAC: twin state-value critics learned from windows of K steps whose buffered
+/// actions are resampled with the current policy.
+pub struct Dcac {
+    config: LearnerConfig,
+    nets: Networks<VCritic>,
+    buffer: BufferLayout,
+    /// K: 1 for RTAC, the buffer's length for DCAC.
+    window: usize,
+}
+
+impl Dcac {
+    pub fn new(
+        space: &ObservationSpace,
+        action_dim: usize,
+        config: LearnerConfig,
+        device: Device,
+    ) -> Result<Self, String> {
+        let buffer = BufferLayout::find(space, action_dim).ok_or_else(|| {
+            format!(
+                "RTAC and DCAC resample the action buffer, and this observation has none ({space})"
+            )
+        })?;
+        let window = match config.algorithm {
+            Algorithm::Rtac => 1,
+            Algorithm::Dcac => buffer.len,
+            Algorithm::Sac => return Err("Dcac::new is for algorithm rtac or dcac".into()),
+        };
+        let observation_dim = space.float_len();
+        let hidden = config.hidden.clone();
+        let nets = Networks::new(observation_dim, action_dim, &config, device, |path| {
+            VCritic::new(path, observation_dim as i64, &hidden)
+        })
+        .map_err(|e| e.to_string())?;
+        Ok(Self {
+            config,
+            nets,
+            buffer,
+            window,
+        })
+    }
+
+    /// K, the window length.
+    pub fn window(&self) -> usize {
+        self.window
+    }
+
+    /// x*₁ … x*_K (`[B, K, obs]`) and log π(a*ᵢ|x*ᵢ) for i = 0 … K−1 (`[B, K]`): a*₀ ~ π(·|x₀),
+    /// then each x*ᵢ is xᵢ with the i newest buffered actions — a₀ … a_{i−1}, chosen from x₀
+    /// on — replaced by a*₀ … a*_{i−1}, and a*ᵢ ~ π(·|x*ᵢ). Gradients flow through the a*.
+    fn resample(&self, windows: &Windows) -> (Tensor, Tensor) {
+        let mut state = windows.first.shallow_clone();
+        let mut resampled = Vec::with_capacity(self.window);
+        let mut log_probs = Vec::with_capacity(self.window);
+        let mut states = Vec::with_capacity(self.window);
+        for i in 0..self.window {
+            let (action, log_prob) = self.nets.actor.sample(&state);
+            resampled.push(action);
+            log_probs.push(log_prob);
+            state = self
+                .buffer
+                .replace_newest(&windows.next.select(1, i as i64), &resampled);
+            states.push(state.shallow_clone());
+        }
+        (Tensor::stack(&states, 1), Tensor::stack(&log_probs, 1))
+    }
+
+    fn min_v(critics: &[VCritic; 2], states: &Tensor) -> Tensor {
+        critics[0]
+            .forward(states)
+            .minimum(&critics[1].forward(states))
+    }
+
+    /// One gradient step of the critics, the actor and α, then the targets' Polyak step.
+    pub fn update_on(&mut self, windows: &Windows) -> UpdateReport {
+        let alpha = self.nets.entropy.alpha();
+        let target = SoftTarget {
+            gamma: self.config.gamma,
+            reward_scale: self.config.reward_scale,
+            entropy_scale: alpha.double_value(&[0]),
+        };
+        let (states, log_probs) = self.resample(windows);
+        let n = valid_length(&windows.omega, &windows.alpha, &windows.ends);
+        let nets = &mut self.nets;
+        // v̂ (Def. 13) with the target critics, outside the graph.
+        let value_target = tch::no_grad(|| {
+            let next_values = Self::min_v(&nets.targets, &states.detach());
+            target.value(
+                &windows.rewards,
+                &log_probs.detach(),
+                &windows.terminals,
+                &next_values,
+                &n,
+            )
+        });
+        // J_V = Σ_j ½ E[(V_j(x₀) − v̂)²]
+        let critic_loss = nets
+            .critics
+            .iter()
+            .map(|v| {
+                0.5 * (v.forward(&windows.first) - &value_target)
+                    .square()
+                    .mean(Kind::Float)
+            })
+            .reduce(|sum, loss| sum + loss)
+            .expect("two critics");
+        nets.critic_optimizer.backward_step(&critic_loss);
+
+        // J_π = −E[v̂] with the live critics: the same n-step sum, its gradient flowing through
+        // the resampled actions (their log-probabilities and the buffers of x*ᵢ).
+        let live_values = Self::min_v(&nets.critics, &states);
+        let actor_loss = -target
+            .value(
+                &windows.rewards,
+                &log_probs,
+                &windows.terminals,
+                &live_values,
+                &n,
+            )
+            .mean(Kind::Float);
+        nets.actor_optimizer.backward_step(&actor_loss);
+        let first_log_prob = log_probs.select(1, 0);
+        nets.entropy.update(&first_log_prob);
+        nets.polyak(self.config.tau);
+        UpdateReport {
+            critic_loss: critic_loss.double_value(&[]),
+            actor_loss: actor_loss.double_value(&[]),
+            alpha: target.entropy_scale,
+            entropy: -first_log_prob.mean(Kind::Float).double_value(&[]),
+        }
+    }
+}
+
+impl Learner for Dcac {
+    fn config(&self) -> &LearnerConfig {
+        &self.config
+    }
+
+    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32> {
+        self.nets.act(observation, deterministic)
+    }
+
+    fn min_memory(&self) -> usize {
+        self.window
+    }
+
+    fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport {
+        let windows =
+            memory.sample_windows(self.config.batch_size, self.window, rng, self.nets.device);
+        self.update_on(&windows)
+    }
+
+    fn state(&self) -> Vec<(String, Tensor)> {
+        self.nets.state()
+    }
+
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        self.nets.load_state(saved)
+    }
+
+    fn policy_state(&self) -> Vec<(String, Tensor)> {
+        self.nets.policy_state()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -121,5 +328,71 @@ mod tests {
         for (got, want) in value.iter().zip([one, three, terminal]) {
             assert!((f64::from(*got) - want).abs() < 1e-5, "{got} vs {want}");
         }
+    }
+
+    #[test]
+    fn resampling_replaces_exactly_the_actions_chosen_from_the_first_state_on() {
+        // Observation: 2 floats, then a buffer of 3 actions of 1 float, then 1 float.
+        let space = ObservationSpace::floats(&[("x", 2), ("actions", 3), ("tail", 1)]);
+        let buffer = BufferLayout::find(&space, 1).unwrap();
+        assert_eq!(
+            buffer,
+            BufferLayout {
+                offset: 2,
+                len: 3,
+                action_dim: 1
+            }
+        );
+        let x = Tensor::from_slice2(&[[10.0f32, 11.0, 1.0, 2.0, 3.0, 99.0]]);
+        let a0 = Tensor::from_slice2(&[[-1.0f32]]);
+        let a1 = Tensor::from_slice2(&[[-2.0f32]]);
+        let one = Vec::<f32>::try_from(
+            buffer
+                .replace_newest(&x, &[a0.shallow_clone()])
+                .flatten(0, -1),
+        )
+        .unwrap();
+        assert_eq!(one, [10.0, 11.0, 1.0, 2.0, -1.0, 99.0]);
+        let two =
+            Vec::<f32>::try_from(buffer.replace_newest(&x, &[a0, a1]).flatten(0, -1)).unwrap();
+        assert_eq!(two, [10.0, 11.0, 1.0, -1.0, -2.0, 99.0]);
+
+        // In a DCAC learner, x*ᵢ carries a*₀ … a*_{i−1} in its newest slots, and nothing else of
+        // xᵢ changes.
+        tch::manual_seed(0);
+        let config = LearnerConfig {
+            algorithm: Algorithm::Dcac,
+            hidden: vec![8],
+            ..LearnerConfig::default()
+        };
+        let dcac = Dcac::new(&space, 1, config, Device::Cpu).unwrap();
+        assert_eq!(dcac.window(), 3);
+        let next = Tensor::from_slice(&[
+            20.0f32, 21.0, 2.0, 3.0, 4.0, 98.0, // x₁
+            30.0, 31.0, 3.0, 4.0, 5.0, 97.0, // x₂
+            40.0, 41.0, 4.0, 5.0, 6.0, 96.0, // x₃
+        ])
+        .view([1, 3, 6]);
+        let windows = Windows {
+            first: x,
+            next: next.shallow_clone(),
+            actions: Tensor::zeros([1, 3, 1], (Kind::Float, Device::Cpu)),
+            rewards: Tensor::zeros([1, 3], (Kind::Float, Device::Cpu)),
+            terminals: Tensor::zeros([1, 3], (Kind::Float, Device::Cpu)),
+            ends: Tensor::zeros([1, 3], (Kind::Int64, Device::Cpu)),
+            omega: Tensor::zeros([1, 3], (Kind::Int64, Device::Cpu)),
+            alpha: Tensor::ones([1, 3], (Kind::Int64, Device::Cpu)),
+        };
+        let (states, log_probs) = dcac.resample(&windows);
+        assert_eq!(states.size(), [1, 3, 6]);
+        assert_eq!(log_probs.size(), [1, 3]);
+        let s = Vec::<f32>::try_from(states.flatten(0, -1)).unwrap();
+        let a = [s[4], s[10], s[16]]; // a*₀ is the newest action of x*₁, and so on.
+        assert_eq!(&s[0..4], &[20.0, 21.0, 2.0, 3.0]);
+        assert_eq!(&s[6..9], &[30.0, 31.0, 3.0]);
+        assert_eq!((s[9], s[10]), (a[0], a[1]));
+        assert_eq!((s[14], s[15], s[16]), (a[0], a[1], a[2]));
+        assert_eq!((s[5], s[11], s[17]), (98.0, 97.0, 96.0));
+        assert!(a.iter().all(|v| v.abs() <= 1.0) && a[0] != 4.0, "{a:?}");
     }
 }

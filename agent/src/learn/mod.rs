@@ -1,17 +1,46 @@
-//! Learning (DESIGN.md §7): networks, replay memory, SAC and the training loop.
+//! Learning (DESIGN.md §7): networks, replay memory, SAC, RTAC and DCAC, checkpoints and the
+//! training loop.
 
 pub mod adam;
 pub mod checkpoint;
 pub mod dcac;
+pub mod learner;
 pub mod memory;
 pub mod model;
 pub mod sac;
 pub mod train;
 
 pub use checkpoint::{CheckpointError, TensorFile};
-pub use memory::{Batch, ReplayMemory};
-pub use sac::{Policy, Sac, SacConfig, UpdateReport};
+pub use dcac::Dcac;
+pub use learner::{Algorithm, Learner, LearnerConfig, Policy, UpdateReport};
+pub use memory::{Batch, ReplayMemory, Transition, Windows};
+pub use sac::Sac;
 pub use train::{
-    Counters, EpisodeReport, Evaluation, POLICY_FILE, PolicyShape, TrainConfig, TrainError,
-    TrainEvent, Trainer, UpdateStats, evaluate, load_policy,
+    Counters, EpisodeReport, Evaluation, POLICY_FILE, PolicyShape, TrainConfig, TrainEnv,
+    TrainError, TrainEvent, Trainer, UpdateStats, evaluate, load_policy,
 };
+
+use crate::env::ObservationSpace;
+
+/// The learner `config.algorithm` names, for observations of `space`.
+pub fn build_learner(
+    space: &ObservationSpace,
+    action_dim: usize,
+    config: LearnerConfig,
+    device: tch::Device,
+) -> Result<Box<dyn Learner>, String> {
+    if space.images.is_some() {
+        return Err(
+            "the learners take float observations for now (no CNN yet): use pipeline = \"lidar\""
+                .into(),
+        );
+    }
+    Ok(match config.algorithm {
+        Algorithm::Sac => Box::new(
+            Sac::new(space.float_len(), action_dim, config, device).map_err(|e| e.to_string())?,
+        ),
+        Algorithm::Rtac | Algorithm::Dcac => {
+            Box::new(Dcac::new(space, action_dim, config, device)?)
+        }
+    })
+}

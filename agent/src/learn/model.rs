@@ -117,3 +117,22 @@ impl QCritic {
             .squeeze_dim(-1)
     }
 }
+
+/// V(x): an MLP over the (augmented) observation, for RTAC and DCAC.
+#[derive(Debug)]
+pub struct VCritic {
+    net: nn::Sequential,
+}
+
+impl VCritic {
+    pub fn new(path: &nn::Path, observation: i64, hidden: &[i64]) -> Self {
+        Self {
+            net: mlp(path, observation, hidden, 1),
+        }
+    }
+
+    /// V(x) over the last dimension: `[…, obs]` → `[…]`.
+    pub fn forward(&self, observation: &Tensor) -> Tensor {
+        self.net.forward(observation).squeeze_dim(-1)
+    }
+}

@@ -1,4 +1,5 @@
-//! The training loop over any turn-based env: random actions first, then SAC updates at the
+//! The training loop over any turn-based env: random actions first, then updates (SAC, RTAC or
+//! DCAC) at the
 //! configured ratio per environment step, evaluation episodes with the deterministic policy,
 //! checkpoints, and a report per episode and per N updates.
 //!
@@ -17,14 +18,39 @@ use serde::{Deserialize, Serialize};
 use tch::Device;
 
 use super::checkpoint::{self, CheckpointError, TensorFile};
-use super::memory::ReplayMemory;
-use super::sac::{Policy, Sac, SacConfig, UpdateReport};
+use super::learner::{Learner, LearnerConfig, Policy, UpdateReport};
+use super::memory::{ReplayMemory, Transition};
 use crate::env::{Env, EnvError};
+
+/// The env `rtrl train` learns in.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainEnv {
+    /// The synthetic racing world (`[sim]`).
+    #[default]
+    Sim,
+    /// Gym's Pendulum-v1, 200-step episodes: the quick check of an algorithm.
+    Pendulum,
+}
+
+impl std::str::FromStr for TrainEnv {
+    type Err = String;
+    fn from_str(name: &str) -> Result<Self, String> {
+        match name {
+            "sim" => Ok(Self::Sim),
+            "pendulum" => Ok(Self::Pendulum),
+            _ => Err(format!("unknown env `{name}`: use sim or pendulum")),
+        }
+    }
+}
 
 /// `[train]` in the config.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
+    pub env: TrainEnv,
+    /// Wrap the env in DelayedEnv with the `[delays]` laws (for RTAC and DCAC).
+    pub delayed: bool,
     /// The budget: training ends with the episode during which this many env steps are reached.
     pub steps: usize,
     /// Steps of uniformly random actions before the first update (the paper's 10,000 is
@@ -40,6 +66,10 @@ pub struct TrainConfig {
     pub eval_episodes: usize,
     /// Deterministic episodes of the final evaluation of the saved policy.
     pub final_eval_episodes: usize,
+    /// Largest sideways offset (metres) and heading error (degrees) of the seeded starts of
+    /// evaluation laps on the synthetic track (and of `rtrl run`), so that they differ.
+    pub eval_start_lateral: f64,
+    pub eval_start_heading: f64,
     /// Env steps between checkpoints (taken at the next episode end; also at the end).
     pub checkpoint_every: usize,
     /// Updates averaged into one line of `updates.jsonl`.
@@ -67,6 +97,8 @@ impl TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
+            env: TrainEnv::Sim,
+            delayed: false,
             steps: 100_000,
             start_steps: 5_000,
             updates_per_step: 1.0,
@@ -74,6 +106,8 @@ impl Default for TrainConfig {
             eval_every: 10_000,
             eval_episodes: 1,
             final_eval_episodes: 10,
+            eval_start_lateral: 1.0,
+            eval_start_heading: 5.0,
             checkpoint_every: 25_000,
             report_every: 1_000,
         }
@@ -175,7 +209,7 @@ pub const POLICY_FILE: &str = "policy.safetensors";
 const LEARNER_FILE: &str = "checkpoint/learner.safetensors";
 const MEMORY_FILE: &str = "checkpoint/memory.safetensors";
 const COUNTERS_KEY: &str = "rtrl.counters";
-const SAC_KEY: &str = "rtrl.sac";
+const LEARNER_KEY: &str = "rtrl.learner";
 /// Metadata of a policy file: `PolicyShape` as JSON.
 pub const POLICY_KEY: &str = "rtrl.policy";
 /// Seeds of evaluation episodes start here (training episodes use small ones).
@@ -208,7 +242,7 @@ fn episode_seed(seed: u64, episode: u64) -> u64 {
 pub struct Trainer<E: Env> {
     env: E,
     eval_env: E,
-    sac: Sac,
+    learner: Box<dyn Learner>,
     memory: ReplayMemory,
     config: TrainConfig,
     seed: u64,
@@ -223,19 +257,13 @@ impl<E: Env> Trainer<E> {
     pub fn new(
         env: E,
         eval_env: E,
-        sac: Sac,
+        learner: Box<dyn Learner>,
         config: TrainConfig,
         seed: u64,
         dir: &Path,
         metadata: BTreeMap<String, String>,
     ) -> Result<Self, TrainError> {
         let space = env.observation_space();
-        if space.images.is_some() {
-            return Err(EnvError::Setup(
-                "SAC here takes float observations; use pipeline = \"lidar\"".into(),
-            )
-            .into());
-        }
         let memory = ReplayMemory::new(
             config.memory_size,
             space.float_len(),
@@ -249,7 +277,7 @@ impl<E: Env> Trainer<E> {
         Ok(Self {
             env,
             eval_env,
-            sac,
+            learner,
             memory,
             config,
             seed,
@@ -259,34 +287,34 @@ impl<E: Env> Trainer<E> {
         })
     }
 
-    /// Continues the run saved in `dir` (its learner, memory and counters); `sac` must have the
+    /// Continues the run saved in `dir` (its learner, memory and counters); `learner` must have the
     /// saved run's shapes. The budget and schedule are `config`'s.
     pub fn resume(
         env: E,
         eval_env: E,
-        sac: Sac,
+        learner: Box<dyn Learner>,
         config: TrainConfig,
         seed: u64,
         dir: &Path,
         metadata: BTreeMap<String, String>,
     ) -> Result<Self, TrainError> {
-        let mut trainer = Self::new(env, eval_env, sac, config, seed, dir, metadata)?;
-        let learner = TensorFile::read(&dir.join(LEARNER_FILE))?;
-        let saved_sac: SacConfig = parse_json(&learner, SAC_KEY)?;
-        if saved_sac.hidden != trainer.sac.config().hidden {
-            return Err(learner
+        let mut trainer = Self::new(env, eval_env, learner, config, seed, dir, metadata)?;
+        let file = TensorFile::read(&dir.join(LEARNER_FILE))?;
+        let saved: LearnerConfig = parse_json(&file, LEARNER_KEY)?;
+        let ours = trainer.learner.config();
+        if (saved.algorithm, &saved.hidden) != (ours.algorithm, &ours.hidden) {
+            return Err(file
                 .mismatch(format!(
-                    "its networks have hidden layers {:?}, this config {:?}",
-                    saved_sac.hidden,
-                    trainer.sac.config().hidden
+                    "it holds {:?} networks with hidden layers {:?}, this config {:?} with {:?}",
+                    saved.algorithm, saved.hidden, ours.algorithm, ours.hidden
                 ))
                 .into());
         }
-        trainer.counters = parse_json(&learner, COUNTERS_KEY)?;
+        trainer.counters = parse_json(&file, COUNTERS_KEY)?;
         trainer
-            .sac
-            .load_state(&learner.tensors)
-            .map_err(|reason| learner.mismatch(reason))?;
+            .learner
+            .load_state(&file.tensors)
+            .map_err(|reason| file.mismatch(reason))?;
         let memory = TensorFile::read(&dir.join(MEMORY_FILE))?;
         trainer
             .memory
@@ -304,8 +332,8 @@ impl<E: Env> Trainer<E> {
         Ok(trainer)
     }
 
-    pub fn sac(&self) -> &Sac {
-        &self.sac
+    pub fn learner(&self) -> &dyn Learner {
+        self.learner.as_ref()
     }
 
     pub fn counters(&self) -> &Counters {
@@ -393,30 +421,27 @@ impl<E: Env> Trainer<E> {
                     .map(|_| rng.random_range(-1.0..=1.0))
                     .collect()
             } else {
-                self.sac.act(&observation.floats, false)
+                self.learner.act(&observation.floats, false)
             };
             let step = self.env.step(&action)?;
-            self.memory.push(
-                &observation.floats,
-                &action,
-                step.reward,
-                &step.observation.floats,
-                step.terminated,
-            );
+            self.memory.push(&Transition {
+                observation: &observation.floats,
+                action: &action,
+                reward: step.reward,
+                next_observation: &step.observation.floats,
+                terminal: step.terminated,
+                end: step.done(),
+                delays: step.info.delays,
+            });
             self.counters.env_steps += 1;
             report.episode_return += step.reward;
             report.length += 1;
             report.lap_time = step.info.lap_time;
             report.finished = step.info.end == Some(reward::EpisodeEnd::Finished);
-            if !exploring {
+            if !exploring && self.memory.len() >= self.learner.min_memory() {
                 self.counters.owed_updates += self.config.updates_per_step;
                 while self.counters.owed_updates >= 1.0 {
-                    let batch = self.memory.sample(
-                        self.sac.config().batch_size,
-                        &mut rng,
-                        self.sac.device(),
-                    );
-                    let update = self.sac.update(&batch);
+                    let update = self.learner.update(&self.memory, &mut rng);
                     self.counters.updates += 1;
                     self.counters.owed_updates -= 1.0;
                     self.counters.wall_seconds = wall_before + session.elapsed().as_secs_f64();
@@ -439,10 +464,10 @@ impl<E: Env> Trainer<E> {
     pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<Evaluation>, EnvError> {
         (0..episodes as u64)
             .map(|k| {
-                let sac = &self.sac;
+                let learner = &self.learner;
                 let mut evaluation = evaluate(
                     &mut self.eval_env,
-                    |observation| sac.act(observation, true),
+                    |observation| learner.act(observation, true),
                     Some(EVAL_SEED + k),
                 )?;
                 let report = &mut evaluation.report;
@@ -463,7 +488,7 @@ impl<E: Env> Trainer<E> {
         let shape = PolicyShape {
             observation_dim: self.env.observation_space().float_len(),
             action_dim: self.env.action_space().dim,
-            hidden: self.sac.config().hidden.clone(),
+            hidden: self.learner.config().hidden.clone(),
         };
         let mut policy_metadata = metadata.clone();
         policy_metadata.insert(
@@ -472,17 +497,17 @@ impl<E: Env> Trainer<E> {
         );
         checkpoint::write(
             &self.dir.join(POLICY_FILE),
-            &self.sac.policy_state(),
+            &self.learner.policy_state(),
             policy_metadata,
         )?;
         let mut learner_metadata = metadata.clone();
         learner_metadata.insert(
-            SAC_KEY.into(),
-            serde_json::to_string(self.sac.config()).expect("plain data"),
+            LEARNER_KEY.into(),
+            serde_json::to_string(self.learner.config()).expect("plain data"),
         );
         checkpoint::write(
             &self.dir.join(LEARNER_FILE),
-            &self.sac.state(),
+            &self.learner.state(),
             learner_metadata,
         )?;
         checkpoint::write(&self.dir.join(MEMORY_FILE), &self.memory.state(), metadata)

@@ -1,0 +1,342 @@
+//! What SAC, RTAC and DCAC share: their config, the `Learner` interface the training loop
+//! drives, and the parts every one of them has — a tanh-Gaussian actor, twin critics with
+//! Polyak-averaged targets, an entropy coefficient, their Adam optimisers and checkpoint state.
+
+use std::collections::HashMap;
+
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor, nn};
+
+use super::adam::Adam;
+use super::memory::ReplayMemory;
+use super::model::Actor;
+
+/// Which algorithm learns.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// Soft Actor-Critic: twin Q(x, a) critics on single transitions.
+    #[default]
+    Sac,
+    /// Real-Time Actor-Critic: state-value critics, the action being applied resampled (n = 1).
+    Rtac,
+    /// Delay-Correcting Actor-Critic: windows of K steps, the longest valid sub-trajectory.
+    Dcac,
+}
+
+impl std::str::FromStr for Algorithm {
+    type Err = String;
+    fn from_str(name: &str) -> Result<Self, String> {
+        match name {
+            "sac" => Ok(Self::Sac),
+            "rtac" => Ok(Self::Rtac),
+            "dcac" => Ok(Self::Dcac),
+            _ => Err(format!("unknown algorithm `{name}`: use sac, rtac or dcac")),
+        }
+    }
+}
+
+/// `[learner]` in the config; defaults are the DCAC paper's (DESIGN.md §7) except the entropy
+/// coefficient, learned from 0.2 towards the target entropy: the paper's fixed α = 1 suits its
+/// MuJoCo rewards, while a racing step earns about 0.15 (0.75 scaled), so a fixed bonus of that
+/// size would outweigh driving.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    pub algorithm: Algorithm,
+    pub learning_rate: f64,
+    /// Discount γ.
+    pub gamma: f64,
+    /// Polyak rate τ of the target critics.
+    pub tau: f64,
+    /// Rewards are multiplied by this before learning.
+    pub reward_scale: f64,
+    /// Entropy coefficient α; with `learn_alpha` its starting value.
+    pub alpha: f64,
+    /// Tune α to keep the policy's entropy near `target_entropy`.
+    pub learn_alpha: bool,
+    /// Entropy the learned α aims for (default: −action dimension).
+    pub target_entropy: Option<f64>,
+    /// Hidden layer widths of every network.
+    pub hidden: Vec<i64>,
+    pub batch_size: usize,
+}
+
+impl LearnerConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.batch_size == 0 || self.hidden.iter().any(|&width| width <= 0) {
+            return Err("[learner] batch_size and every hidden width must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.tau) {
+            return Err(format!(
+                "[learner] gamma = {} and tau = {} must lie in [0, 1]",
+                self.gamma, self.tau
+            ));
+        }
+        if self.alpha <= 0.0 || self.learning_rate <= 0.0 {
+            return Err("[learner] alpha and learning_rate must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            algorithm: Algorithm::Sac,
+            learning_rate: 3e-4,
+            gamma: 0.99,
+            tau: 0.005,
+            reward_scale: 5.0,
+            alpha: 0.2,
+            learn_alpha: true,
+            target_entropy: None,
+            hidden: vec![256, 256],
+            batch_size: 256,
+        }
+    }
+}
+
+/// What one update did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct UpdateReport {
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha: f64,
+    /// −E[log π(a|x)] of the batch.
+    pub entropy: f64,
+}
+
+/// What the training loop needs of an algorithm.
+pub trait Learner {
+    fn config(&self) -> &LearnerConfig;
+    /// The action for one observation: sampled while exploring, the mode when evaluating.
+    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32>;
+    /// Steps the memory must hold before the first update.
+    fn min_memory(&self) -> usize;
+    /// One update from a batch it samples from `memory`.
+    fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport;
+    /// Every network, target, α and optimiser moment, named: what a checkpoint saves.
+    fn state(&self) -> Vec<(String, Tensor)>;
+    /// Restores [`Learner::state`]; names the first tensor that is missing or of another shape.
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String>;
+    /// The actor's weights alone: what `rtrl run` needs.
+    fn policy_state(&self) -> Vec<(String, Tensor)>;
+}
+
+/// The entropy coefficient α = exp(log α), fixed or tuned (SAC, eq. 18).
+pub struct Entropy {
+    store: nn::VarStore,
+    log_alpha: Tensor,
+    optimizer: Adam,
+    /// The entropy H̄ a learned α aims for; none when α is fixed.
+    target: Option<f64>,
+}
+
+impl Entropy {
+    fn new(config: &LearnerConfig, action_dim: usize, device: Device) -> Self {
+        let store = nn::VarStore::new(device);
+        let log_alpha = store
+            .root()
+            .var("log_alpha", &[1], nn::Init::Const(config.alpha.ln()));
+        Self {
+            optimizer: Adam::new(&store, config.learning_rate),
+            target: config
+                .learn_alpha
+                .then(|| config.target_entropy.unwrap_or(-(action_dim as f64))),
+            store,
+            log_alpha,
+        }
+    }
+
+    /// α, outside the graph.
+    pub fn alpha(&self) -> Tensor {
+        self.log_alpha.detach().exp()
+    }
+
+    /// J(α) = E[−α (log π(ã|x) + H̄)], a step on log α   (SAC, eq. 18)
+    pub fn update(&mut self, log_prob: &Tensor) {
+        if let Some(target) = self.target {
+            let loss = -(&self.log_alpha * (log_prob.detach() + target)).mean(Kind::Float);
+            self.optimizer.backward_step(&loss);
+        }
+    }
+}
+
+/// An actor, twin critics of type `C` with their targets, and α, with their optimisers.
+pub struct Networks<C> {
+    pub device: Device,
+    actor_store: nn::VarStore,
+    pub actor: Actor,
+    pub actor_optimizer: Adam,
+    critic_store: nn::VarStore,
+    pub critics: [C; 2],
+    pub critic_optimizer: Adam,
+    target_store: nn::VarStore,
+    pub targets: [C; 2],
+    pub entropy: Entropy,
+}
+
+impl<C> Networks<C> {
+    /// `critic(path)` builds one critic under `path`.
+    pub fn new(
+        observation_dim: usize,
+        action_dim: usize,
+        config: &LearnerConfig,
+        device: Device,
+        critic: impl Fn(&nn::Path) -> C,
+    ) -> Result<Self, tch::TchError> {
+        let actor_store = nn::VarStore::new(device);
+        let actor = Actor::new(
+            &(actor_store.root() / "actor"),
+            observation_dim as i64,
+            &config.hidden,
+            action_dim as i64,
+        );
+        let twin = |store: &nn::VarStore| {
+            let root = store.root() / "critic";
+            [critic(&(&root / "q1")), critic(&(&root / "q2"))]
+        };
+        let critic_store = nn::VarStore::new(device);
+        let critics = twin(&critic_store);
+        let mut target_store = nn::VarStore::new(device);
+        let targets = twin(&target_store);
+        target_store.copy(&critic_store)?;
+        target_store.freeze();
+        Ok(Self {
+            device,
+            actor_optimizer: Adam::new(&actor_store, config.learning_rate),
+            critic_optimizer: Adam::new(&critic_store, config.learning_rate),
+            entropy: Entropy::new(config, action_dim, device),
+            actor_store,
+            actor,
+            critic_store,
+            critics,
+            target_store,
+            targets,
+        })
+    }
+
+    pub fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32> {
+        self.actor.act(observation, deterministic, self.device)
+    }
+
+    /// θ̄ ← τθ + (1 − τ)θ̄
+    pub fn polyak(&mut self, tau: f64) {
+        let live = self.critic_store.variables();
+        tch::no_grad(|| {
+            for (name, mut target) in self.target_store.variables() {
+                let source = &live[&name];
+                target.copy_(&(&target * (1.0 - tau) + source * tau));
+            }
+        });
+    }
+
+    fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
+        [
+            ("actor", &self.actor_store),
+            ("critic", &self.critic_store),
+            ("target", &self.target_store),
+            ("alpha", &self.entropy.store),
+        ]
+    }
+
+    fn optimizers_mut(&mut self) -> [(&'static str, &mut Adam); 3] {
+        [
+            ("actor", &mut self.actor_optimizer),
+            ("critic", &mut self.critic_optimizer),
+            ("alpha", &mut self.entropy.optimizer),
+        ]
+    }
+
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut state = Vec::new();
+        for (prefix, store) in self.stores() {
+            for (name, tensor) in store.variables() {
+                state.push((format!("{prefix}.{name}"), tensor));
+            }
+        }
+        for (prefix, optimizer) in [
+            ("actor", &self.actor_optimizer),
+            ("critic", &self.critic_optimizer),
+            ("alpha", &self.entropy.optimizer),
+        ] {
+            state.extend(optimizer.state(&format!("adam.{prefix}.")));
+        }
+        state
+    }
+
+    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        for (prefix, store) in self.stores() {
+            load_store(store, &format!("{prefix}."), saved)?;
+        }
+        for (prefix, optimizer) in self.optimizers_mut() {
+            optimizer.load_state(&format!("adam.{prefix}."), saved)?;
+        }
+        Ok(())
+    }
+
+    pub fn policy_state(&self) -> Vec<(String, Tensor)> {
+        self.actor_store.variables().into_iter().collect()
+    }
+}
+
+/// Copies `saved[prefix + name]` into each variable of `store`; names the first tensor that is
+/// missing or of another shape.
+pub fn load_store(
+    store: &nn::VarStore,
+    prefix: &str,
+    saved: &HashMap<String, Tensor>,
+) -> Result<(), String> {
+    for (name, mut tensor) in store.variables() {
+        let key = format!("{prefix}{name}");
+        let value = saved.get(&key).ok_or_else(|| format!("{key} is missing"))?;
+        if value.size() != tensor.size() {
+            return Err(format!(
+                "{key} has shape {:?}, this network {:?}",
+                value.size(),
+                tensor.size()
+            ));
+        }
+        tch::no_grad(|| tensor.copy_(value));
+    }
+    Ok(())
+}
+
+/// A trained actor on its own, loaded from [`Learner::policy_state`]'s tensors.
+pub struct Policy {
+    _store: nn::VarStore,
+    actor: Actor,
+    device: Device,
+}
+
+impl Policy {
+    pub fn new(
+        observation_dim: usize,
+        action_dim: usize,
+        hidden: &[i64],
+        weights: &HashMap<String, Tensor>,
+        device: Device,
+    ) -> Result<Self, String> {
+        let mut store = nn::VarStore::new(device);
+        let actor = Actor::new(
+            &(store.root() / "actor"),
+            observation_dim as i64,
+            hidden,
+            action_dim as i64,
+        );
+        load_store(&store, "", weights)?;
+        store.freeze();
+        Ok(Self {
+            _store: store,
+            actor,
+            device,
+        })
+    }
+
+    /// tanh(μ(x)): the policy's mode.
+    pub fn act(&self, observation: &[f32]) -> Vec<f32> {
+        self.actor.act(observation, true, self.device)
+    }
+}
