@@ -1,10 +1,11 @@
 //! `rtrl plot RUN`: learning curves (returns, lap times, critic loss, entropy) as one PNG and a
-//! top-down map of the run's best evaluation lap.
+//! top-down map of the run's best evaluation lap; `rtrl plot RUN…`: several runs compared.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use agent::learn::{EpisodeReport, UpdateStats};
+use agent::learn::{EpisodeReport, TrainEnv, UpdateStats};
 use anyhow::Context;
 use capture::Frame;
 use clap::Args;
@@ -18,9 +19,11 @@ use crate::train::{BEST_LAP_FILE, BestLap, EPISODES_FILE, UPDATES_FILE};
 
 #[derive(Args, Debug)]
 pub struct PlotArgs {
-    /// The run folder of `rtrl train`.
-    run: PathBuf,
-    /// Where the PNGs go [default: the run folder].
+    /// Run folders of `rtrl train`: one draws its curves and best lap; several are compared
+    /// (evaluation returns per algorithm, each seed thin, the mean thick).
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// Where the PNGs go [default: the run folder; for a comparison, comparison.png here].
     #[arg(long)]
     out: Option<PathBuf>,
 }
@@ -36,26 +39,46 @@ const FONTS: [&str; 4] = [
 ];
 
 pub fn run(args: PlotArgs) -> anyhow::Result<()> {
-    let out = args.out.clone().unwrap_or_else(|| args.run.clone());
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let config = Config::load(&args.run.join("config.toml"))
-        .with_context(|| format!("{} is not an rtrl run folder", args.run.display()))?;
-    let episodes: Vec<EpisodeReport> = read_jsonl(&args.run.join(EPISODES_FILE))?;
-    let updates: Vec<UpdateStats> = read_jsonl(&args.run.join(UPDATES_FILE))?;
+    register_font()?;
+    if let [run] = args.runs.as_slice() {
+        let out = args.out.clone().unwrap_or_else(|| run.clone());
+        plot_run(run, &out)
+    } else {
+        let out = args.out.unwrap_or_else(|| PathBuf::from("comparison.png"));
+        compare(&args.runs, &out)
+    }
+}
+
+fn load_run(run: &Path) -> anyhow::Result<(Config, Vec<EpisodeReport>)> {
+    let config = Config::load(&run.join("config.toml"))
+        .with_context(|| format!("{} is not an rtrl run folder", run.display()))?;
+    let episodes: Vec<EpisodeReport> = read_jsonl(&run.join(EPISODES_FILE))?;
     anyhow::ensure!(
         !episodes.is_empty(),
         "{} has no episodes yet",
-        args.run.display()
+        run.display()
     );
-    register_font()?;
+    Ok((config, episodes))
+}
+
+fn plot_run(run: &Path, out: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let (config, episodes) = load_run(run)?;
+    let updates: Vec<UpdateStats> = read_jsonl(&run.join(UPDATES_FILE))?;
+    if config.train.env != TrainEnv::Sim {
+        let curves = out.join("learning.png");
+        draw_curves(&curves, "pendulum", None, &episodes, &updates)?;
+        println!("{}", curves.display());
+        return Ok(());
+    }
     let track = Arc::new(Track::find(&config.sim.track)?);
     let limit = Autopilot::new(&World::new(track.clone(), CarParams::default()))
         .profile()
         .lap_time;
     let curves = out.join("learning.png");
-    draw_curves(&curves, &config.sim.track, limit, &episodes, &updates)?;
+    draw_curves(&curves, &config.sim.track, Some(limit), &episodes, &updates)?;
     println!("{}", curves.display());
-    if let Ok(bytes) = std::fs::read(args.run.join(BEST_LAP_FILE)) {
+    if let Ok(bytes) = std::fs::read(run.join(BEST_LAP_FILE)) {
         let best: BestLap = serde_json::from_slice(&bytes)
             .with_context(|| format!("{} does not parse", BEST_LAP_FILE))?;
         let (rgba, height) = draw_map(&track, &Raster::new(&track), &best.positions, 800);
@@ -120,7 +143,7 @@ struct Series {
 fn draw_curves(
     path: &Path,
     track: &str,
-    limit: f64,
+    limit: Option<f64>,
     episodes: &[EpisodeReport],
     updates: &[UpdateStats],
 ) -> anyhow::Result<()> {
@@ -167,7 +190,7 @@ fn draw_curves(
         Panel {
             title: "lap time of finished laps",
             y_label: "seconds",
-            series: vec![
+            series: [
                 series(
                     "training",
                     RGBColor(150, 170, 220),
@@ -175,19 +198,25 @@ fn draw_curves(
                     false,
                 ),
                 series("evaluation", BLUE, points(true, lap), false),
-                series(
-                    &format!("limit lap {limit:.2} s"),
-                    RED,
-                    vec![(0.0, limit), (max_steps, limit)],
-                    true,
-                ),
-                series(
-                    "1.25 × limit",
-                    RGBColor(240, 150, 60),
-                    vec![(0.0, 1.25 * limit), (max_steps, 1.25 * limit)],
-                    true,
-                ),
-            ],
+            ]
+            .into_iter()
+            .chain(limit.into_iter().flat_map(|limit| {
+                [
+                    series(
+                        &format!("limit lap {limit:.2} s"),
+                        RED,
+                        vec![(0.0, limit), (max_steps, limit)],
+                        true,
+                    ),
+                    series(
+                        "1.25 × limit",
+                        RGBColor(240, 150, 60),
+                        vec![(0.0, 1.25 * limit), (max_steps, 1.25 * limit)],
+                        true,
+                    ),
+                ]
+            }))
+            .collect(),
         },
         Panel {
             title: "critic loss (mean per report)",
@@ -209,20 +238,164 @@ fn draw_curves(
         },
     ];
 
-    let mut rgb = vec![255u8; (3 * WIDTH * HEIGHT) as usize];
+    save_panels(
+        path,
+        &format!("rtrl train on {track}"),
+        &panels,
+        (2, 2),
+        max_steps,
+    )
+}
+
+/// Draws `panels` in a grid under `title` and writes the PNG.
+fn save_panels(
+    path: &Path,
+    title: &str,
+    panels: &[Panel<'_>],
+    grid: (usize, usize),
+    max_steps: f64,
+) -> anyhow::Result<()> {
+    let (width, height) = (WIDTH, HEIGHT * grid.0 as u32 / 2);
+    let mut rgb = vec![255u8; (3 * width * height) as usize];
     {
-        let root = BitMapBackend::with_buffer(&mut rgb, (WIDTH, HEIGHT)).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut rgb, (width, height)).into_drawing_area();
         root.fill(&WHITE)?;
-        let root = root.titled(&format!("rtrl train on {track}"), ("sans-serif", 24))?;
-        for (area, panel) in root.split_evenly((2, 2)).iter().zip(&panels) {
+        let root = root.titled(title, ("sans-serif", 24))?;
+        for (area, panel) in root.split_evenly(grid).iter().zip(panels) {
             draw_panel(area, panel, max_steps)?;
         }
         root.present()?;
     }
-    let image = image::RgbImage::from_raw(WIDTH, HEIGHT, rgb).context("an RGB buffer")?;
+    let image = image::RgbImage::from_raw(width, height, rgb).context("an RGB buffer")?;
     image
         .save(path)
         .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Each algorithm's evaluation curves (env step, mean return), one per run.
+type CurvesByAlgorithm = BTreeMap<String, Vec<Vec<(f64, f64)>>>;
+
+/// Evaluation returns of several runs, grouped by env (one panel each) and algorithm (one
+/// colour each): every run thin, the mean over a group's runs thick. Prints each group's final
+/// evaluation (the mean return of `summary.json`).
+fn compare(runs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
+    let mut groups: BTreeMap<String, CurvesByAlgorithm> = BTreeMap::new();
+    let mut finals: BTreeMap<(String, String), Vec<f64>> = BTreeMap::new();
+    let mut max_steps = 1.0f64;
+    for run in runs {
+        let (config, episodes) = load_run(run)?;
+        let world = match config.train.env {
+            TrainEnv::Sim => config.sim.track.clone(),
+            TrainEnv::Pendulum => "pendulum".into(),
+        };
+        let env = if config.train.delayed {
+            format!("{world}, delayed")
+        } else {
+            world
+        };
+        let algorithm = format!("{:?}", config.learner.algorithm).to_uppercase();
+        // Mean of each evaluation's episodes, by env step.
+        let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+        for e in episodes.iter().filter(|e| e.evaluation) {
+            by_step
+                .entry(e.env_steps)
+                .or_default()
+                .push(e.episode_return);
+        }
+        let curve: Vec<(f64, f64)> = by_step
+            .into_iter()
+            .map(|(step, returns)| {
+                (
+                    step as f64,
+                    returns.iter().sum::<f64>() / returns.len() as f64,
+                )
+            })
+            .collect();
+        max_steps = max_steps.max(curve.last().map_or(1.0, |p| p.0));
+        if let Some(&(_, last)) = curve.last() {
+            finals
+                .entry((env.clone(), algorithm.clone()))
+                .or_default()
+                .push(last);
+        }
+        groups
+            .entry(env)
+            .or_default()
+            .entry(algorithm)
+            .or_default()
+            .push(curve);
+    }
+    for ((env, algorithm), returns) in &finals {
+        let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+        let each: Vec<String> = returns.iter().map(|r| format!("{r:.1}")).collect();
+        println!(
+            "{env}: {algorithm} final evaluation return {mean:.1} over {} runs ({})",
+            returns.len(),
+            each.join(", ")
+        );
+    }
+    let palette = [BLUE, RED, RGBColor(30, 150, 60), MAGENTA];
+    let light = |c: RGBColor| {
+        RGBColor(
+            ((u16::from(c.0) + 2 * 255) / 3) as u8,
+            ((u16::from(c.1) + 2 * 255) / 3) as u8,
+            ((u16::from(c.2) + 2 * 255) / 3) as u8,
+        )
+    };
+    let titles: Vec<String> = groups
+        .keys()
+        .map(|env| format!("evaluation return: {env}"))
+        .collect();
+    let panels: Vec<Panel<'_>> = groups
+        .values()
+        .zip(&titles)
+        .map(|(algorithms, title)| {
+            let mut series = Vec::new();
+            for (k, (algorithm, curves)) in algorithms.iter().enumerate() {
+                let colour = palette[k % palette.len()];
+                for curve in curves {
+                    series.push(Series {
+                        label: String::new(),
+                        colour: light(colour),
+                        points: curve.clone(),
+                        line: true,
+                    });
+                }
+                series.push(Series {
+                    label: format!("{algorithm} (mean of {})", curves.len()),
+                    colour,
+                    points: mean_curve(curves),
+                    line: true,
+                });
+            }
+            Panel {
+                title,
+                y_label: "return",
+                series,
+            }
+        })
+        .collect();
+    save_panels(
+        out,
+        "rtrl: DCAC and SAC under random delays",
+        &panels,
+        (panels.len().max(1), 1),
+        max_steps,
+    )?;
+    println!("{}", out.display());
+    Ok(())
+}
+
+/// The pointwise mean of curves evaluated at the same steps (the shortest length wins).
+fn mean_curve(curves: &[Vec<(f64, f64)>]) -> Vec<(f64, f64)> {
+    let len = curves.iter().map(Vec::len).min().unwrap_or(0);
+    (0..len)
+        .map(|i| {
+            let step = curves[0][i].0;
+            let mean = curves.iter().map(|c| c[i].1).sum::<f64>() / curves.len() as f64;
+            (step, mean)
+        })
+        .collect()
 }
 
 fn draw_panel<DB: DrawingBackend>(
@@ -279,9 +452,11 @@ where
                 )
                 .map_err(|e| anyhow::anyhow!("{e}"))?
         };
-        drawn
-            .label(&series.label)
-            .legend(move |(x, y)| Rectangle::new([(x, y - 4), (x + 14, y + 4)], colour.filled()));
+        if !series.label.is_empty() {
+            drawn.label(&series.label).legend(move |(x, y)| {
+                Rectangle::new([(x, y - 4), (x + 14, y + 4)], colour.filled())
+            });
+        }
     }
     chart
         .configure_series_labels()

@@ -196,28 +196,21 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     )
     .map_err(anyhow::Error::msg)?;
     let metadata = BTreeMap::from([(CONFIG_KEY.to_string(), config.to_toml())]);
+    if args.resume.is_none() {
+        write_atomically(&dir.join(CONFIG_FILE), config.to_toml().as_bytes())?;
+    }
+    let trainer = Trainer::new(
+        env,
+        eval_env,
+        learner,
+        config.train.clone(),
+        config.seed,
+        &dir,
+        metadata,
+    )?;
     let mut trainer = match &args.resume {
-        Some(_) => Trainer::resume(
-            env,
-            eval_env,
-            learner,
-            config.train.clone(),
-            config.seed,
-            &dir,
-            metadata,
-        )?,
-        None => {
-            write_atomically(&dir.join(CONFIG_FILE), config.to_toml().as_bytes())?;
-            Trainer::new(
-                env,
-                eval_env,
-                learner,
-                config.train.clone(),
-                config.seed,
-                &dir,
-                metadata,
-            )?
-        }
+        Some(_) => trainer.resume()?,
+        None => trainer,
     };
     println!(
         "rtrl train: {} on {} (observation: {space}), {} env steps on {device:?}, run folder {}",
@@ -437,7 +430,7 @@ impl RunLog {
                     let r = &evaluation.report;
                     let outcome = match (r.finished, r.lap_time) {
                         (true, Some(lap)) => format!("lap {lap:.2} s"),
-                        _ => format!("no finish ({} steps)", r.length),
+                        _ => format!("{} steps without a finish", r.length),
                     };
                     bar.suspend(|| {
                         println!(

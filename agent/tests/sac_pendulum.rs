@@ -115,16 +115,9 @@ fn a_resumed_run_makes_exactly_the_updates_of_the_uninterrupted_one() {
     first.run(&AtomicBool::new(false), |_| {}).unwrap();
     assert_eq!(first.counters().env_steps, 400);
     drop(first);
-    let mut resumed = Trainer::resume(
-        Pendulum::new(200, 1),
-        Pendulum::new(200, 2),
-        sac(vec![32, 32]),
-        config(600),
-        1,
-        interrupted.path(),
-        BTreeMap::new(),
-    )
-    .unwrap();
+    let mut resumed = trainer(interrupted.path(), vec![32, 32], &config(600))
+        .resume()
+        .unwrap();
     assert_eq!(resumed.counters().updates, 300);
     resumed.run(&AtomicBool::new(false), |_| {}).unwrap();
 
@@ -136,29 +129,13 @@ fn a_resumed_run_makes_exactly_the_updates_of_the_uninterrupted_one() {
     }
 
     // Another network shape, and a damaged file, are refused with the reason.
-    let wrong = Trainer::resume(
-        Pendulum::new(200, 1),
-        Pendulum::new(200, 2),
-        sac(vec![16]),
-        config(600),
-        1,
-        interrupted.path(),
-        BTreeMap::new(),
-    );
+    let wrong = trainer(interrupted.path(), vec![16], &config(600)).resume();
     let message = wrong.err().unwrap().to_string();
     assert!(message.contains("hidden layers [32, 32]"), "{message}");
     let learner = interrupted.path().join("checkpoint/learner.safetensors");
     let bytes = std::fs::read(&learner).unwrap();
     std::fs::write(&learner, &bytes[..bytes.len() - 100]).unwrap();
-    let corrupt = Trainer::resume(
-        Pendulum::new(200, 1),
-        Pendulum::new(200, 2),
-        sac(vec![32, 32]),
-        config(600),
-        1,
-        interrupted.path(),
-        BTreeMap::new(),
-    );
+    let corrupt = trainer(interrupted.path(), vec![32, 32], &config(600)).resume();
     let message = corrupt.err().unwrap().to_string();
     assert!(message.contains("truncated or corrupt"), "{message}");
 }

@@ -3,12 +3,10 @@
 //! their buffers that were chosen from x₀ on are resampled with the current policy (giving
 //! x*ᵢ), which is only sound while those actions cannot have influenced what xᵢ shows.
 
-use std::collections::HashMap;
-
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
-use super::learner::{Algorithm, Learner, LearnerConfig, Networks, UpdateReport};
+use super::learner::{Algorithm, Learner, LearnerConfig, NetworkState, Networks, UpdateReport};
 use super::memory::{ReplayMemory, Windows};
 use super::model::VCritic;
 use crate::env::ObservationSpace;
@@ -253,10 +251,6 @@ impl Learner for Dcac {
         &self.config
     }
 
-    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32> {
-        self.nets.act(observation, deterministic)
-    }
-
     fn min_memory(&self) -> usize {
         self.window
     }
@@ -267,16 +261,12 @@ impl Learner for Dcac {
         self.update_on(&windows)
     }
 
-    fn state(&self) -> Vec<(String, Tensor)> {
-        self.nets.state()
+    fn networks(&self) -> &dyn NetworkState {
+        &self.nets
     }
 
-    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
-        self.nets.load_state(saved)
-    }
-
-    fn policy_state(&self) -> Vec<(String, Tensor)> {
-        self.nets.policy_state()
+    fn networks_mut(&mut self) -> &mut dyn NetworkState {
+        &mut self.nets
     }
 }
 

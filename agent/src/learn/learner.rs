@@ -111,17 +111,37 @@ pub struct UpdateReport {
 /// What the training loop needs of an algorithm.
 pub trait Learner {
     fn config(&self) -> &LearnerConfig;
-    /// The action for one observation: sampled while exploring, the mode when evaluating.
-    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32>;
     /// Steps the memory must hold before the first update.
     fn min_memory(&self) -> usize;
     /// One update from a batch it samples from `memory`.
     fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport;
+    /// Its actor, critics, targets and α.
+    fn networks(&self) -> &dyn NetworkState;
+    fn networks_mut(&mut self) -> &mut dyn NetworkState;
+
+    /// The action for one observation: sampled while exploring, the mode when evaluating.
+    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32> {
+        self.networks().act(observation, deterministic)
+    }
     /// Every network, target, α and optimiser moment, named: what a checkpoint saves.
-    fn state(&self) -> Vec<(String, Tensor)>;
+    fn state(&self) -> Vec<(String, Tensor)> {
+        self.networks().state()
+    }
     /// Restores [`Learner::state`]; names the first tensor that is missing or of another shape.
-    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String>;
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        self.networks_mut().load_state(saved)
+    }
     /// The actor's weights alone: what `rtrl run` needs.
+    fn policy_state(&self) -> Vec<(String, Tensor)> {
+        self.networks().policy_state()
+    }
+}
+
+/// What every learner's [`Networks`] offer, whatever their critics.
+pub trait NetworkState {
+    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32>;
+    fn state(&self) -> Vec<(String, Tensor)>;
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String>;
     fn policy_state(&self) -> Vec<(String, Tensor)>;
 }
 
@@ -218,10 +238,6 @@ impl<C> Networks<C> {
         })
     }
 
-    pub fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32> {
-        self.actor.act(observation, deterministic, self.device)
-    }
-
     /// θ̄ ← τθ + (1 − τ)θ̄
     pub fn polyak(&mut self, tau: f64) {
         let live = self.critic_store.variables();
@@ -249,8 +265,14 @@ impl<C> Networks<C> {
             ("alpha", &mut self.entropy.optimizer),
         ]
     }
+}
 
-    pub fn state(&self) -> Vec<(String, Tensor)> {
+impl<C> NetworkState for Networks<C> {
+    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32> {
+        self.actor.act(observation, deterministic, self.device)
+    }
+
+    fn state(&self) -> Vec<(String, Tensor)> {
         let mut state = Vec::new();
         for (prefix, store) in self.stores() {
             for (name, tensor) in store.variables() {
@@ -267,7 +289,7 @@ impl<C> Networks<C> {
         state
     }
 
-    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
         for (prefix, store) in self.stores() {
             load_store(store, &format!("{prefix}."), saved)?;
         }
@@ -277,7 +299,7 @@ impl<C> Networks<C> {
         Ok(())
     }
 
-    pub fn policy_state(&self) -> Vec<(String, Tensor)> {
+    fn policy_state(&self) -> Vec<(String, Tensor)> {
         self.actor_store.variables().into_iter().collect()
     }
 }

@@ -2,12 +2,10 @@
 //! twin Q critics with Polyak-averaged targets, a tanh-Gaussian actor, and a fixed or learned
 //! entropy coefficient α.
 
-use std::collections::HashMap;
-
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
-use super::learner::{Learner, LearnerConfig, Networks, UpdateReport};
+use super::learner::{Learner, LearnerConfig, NetworkState, Networks, UpdateReport};
 use super::memory::{Batch, ReplayMemory};
 use super::model::QCritic;
 
@@ -88,10 +86,6 @@ impl Learner for Sac {
         &self.config
     }
 
-    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32> {
-        self.nets.act(observation, deterministic)
-    }
-
     fn min_memory(&self) -> usize {
         1
     }
@@ -101,15 +95,11 @@ impl Learner for Sac {
         self.update_on(&batch)
     }
 
-    fn state(&self) -> Vec<(String, Tensor)> {
-        self.nets.state()
+    fn networks(&self) -> &dyn NetworkState {
+        &self.nets
     }
 
-    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
-        self.nets.load_state(saved)
-    }
-
-    fn policy_state(&self) -> Vec<(String, Tensor)> {
-        self.nets.policy_state()
+    fn networks_mut(&mut self) -> &mut dyn NetworkState {
+        &mut self.nets
     }
 }

@@ -287,18 +287,12 @@ impl<E: Env> Trainer<E> {
         })
     }
 
-    /// Continues the run saved in `dir` (its learner, memory and counters); `learner` must have the
-    /// saved run's shapes. The budget and schedule are `config`'s.
-    pub fn resume(
-        env: E,
-        eval_env: E,
-        learner: Box<dyn Learner>,
-        config: TrainConfig,
-        seed: u64,
-        dir: &Path,
-        metadata: BTreeMap<String, String>,
-    ) -> Result<Self, TrainError> {
-        let mut trainer = Self::new(env, eval_env, learner, config, seed, dir, metadata)?;
+    /// Loads the run saved in this trainer's folder (its learner, memory and counters) to
+    /// continue it; the learner must have the saved run's shapes. The budget and schedule stay
+    /// this trainer's config.
+    pub fn resume(self) -> Result<Self, TrainError> {
+        let mut trainer = self;
+        let dir = trainer.dir.clone();
         let file = TensorFile::read(&dir.join(LEARNER_FILE))?;
         let saved: LearnerConfig = parse_json(&file, LEARNER_KEY)?;
         let ours = trainer.learner.config();
