@@ -249,10 +249,18 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    let final_laps = trainer.evaluate(config.train.final_eval_episodes)?;
+    // The saved policy (the best evaluation's actor), on laps it was not chosen on.
+    let counters = trainer.counters();
+    let (policy, _) = load_policy(&dir.join(POLICY_FILE), device)?;
+    let mut env = make_env(&evaluation_config(&config), config.seed)?;
+    let mut final_laps = drive(&mut env, &policy, config.train.final_eval_episodes)?;
+    for lap in &mut final_laps {
+        lap.report.env_steps = counters.env_steps;
+        lap.report.updates = counters.updates;
+        lap.report.wall_seconds = counters.wall_seconds;
+    }
     let reports: Vec<EpisodeReport> = final_laps.iter().map(|e| e.report.clone()).collect();
     log.record(&TrainEvent::Evaluation(&final_laps), &bar)?;
-    let counters = trainer.counters();
     let summary = LapSummary {
         first_finish_seconds: log.first_finish_seconds,
         env_steps: counters.env_steps,
@@ -450,6 +458,17 @@ impl RunLog {
                 self.episodes.flush()?;
                 self.updates.flush()?;
             }
+            TrainEvent::BestPolicy(score) => {
+                let laps = score.mean_lap_time.map_or(String::new(), |lap| {
+                    format!(", every lap finished, mean {lap:.2} s")
+                });
+                bar.suspend(|| {
+                    println!(
+                        "new best policy at step {}: mean evaluation return {:.1}{laps}",
+                        score.env_steps, score.mean_return
+                    )
+                });
+            }
         }
         bar.set_message(format!(
             "return {:.1}  best eval lap {}  {:.0} updates/s",
@@ -513,11 +532,13 @@ pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
         let racing = config.racing();
         let interface = LiveRacing::connect(&local.live, &racing, &local.keyboard)?;
         let mut env = RealTimeEnv::new(interface, racing.timing.clone())?;
-        drive(&mut env, &policy, &args)?
+        drive(&mut env, &policy, args.episodes)?
     } else {
         let mut env = make_env(&evaluation_config(&config), config.seed)?;
-        drive(&mut env, &policy, &args)?
+        drive(&mut env, &policy, args.episodes)?
     };
+    let reports: Vec<EpisodeReport> = reports.into_iter().map(|e| e.report).collect();
+    print_laps(&reports, args.json)?;
     let track = if args.live {
         local.live.track.clone()
     } else {
@@ -532,30 +553,34 @@ pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn drive<E: Env>(
-    env: &mut E,
-    policy: &Policy,
-    args: &RunArgs,
-) -> anyhow::Result<Vec<EpisodeReport>> {
-    (0..args.episodes)
+/// `episodes` deterministic laps of `policy`, lap k from reset seed k (so `rtrl run` repeats
+/// the final evaluation of `rtrl train`).
+fn drive<E: Env>(env: &mut E, policy: &Policy, episodes: usize) -> anyhow::Result<Vec<Evaluation>> {
+    (0..episodes)
         .map(|k| {
-            let mut report = evaluate(env, |o| policy.act(o), Some(k as u64))?.report;
-            report.episode = k as u64;
-            if args.json {
-                println!("{}", serde_json::to_string(&report)?);
-            } else {
-                println!(
-                    "lap {}: {} (return {:.1}, {} steps)",
-                    k + 1,
-                    match (report.finished, report.lap_time) {
-                        (true, Some(lap)) => format!("finished in {lap:.2} s"),
-                        _ => "did not finish".into(),
-                    },
-                    report.episode_return,
-                    report.length
-                );
-            }
-            Ok(report)
+            let mut evaluation = evaluate(env, |o| policy.act(o), Some(k as u64))?;
+            evaluation.report.episode = k as u64;
+            Ok(evaluation)
         })
         .collect()
+}
+
+fn print_laps(reports: &[EpisodeReport], json: bool) -> anyhow::Result<()> {
+    for report in reports {
+        if json {
+            println!("{}", serde_json::to_string(report)?);
+        } else {
+            println!(
+                "lap {}: {} (return {:.1}, {} steps)",
+                report.episode + 1,
+                match (report.finished, report.lap_time) {
+                    (true, Some(lap)) => format!("finished in {lap:.2} s"),
+                    _ => "did not finish".into(),
+                },
+                report.episode_return,
+                report.length
+            );
+        }
+    }
+    Ok(())
 }

@@ -31,6 +31,7 @@ batch_size = 64
 steps = 1500
 start_steps = 500
 eval_every = 1000
+eval_episodes = 2
 checkpoint_every = 1000
 final_eval_episodes = 2
 report_every = 100
@@ -58,9 +59,11 @@ fn train_writes_a_run_that_resumes_runs_and_plots() {
     assert!(trained >= 3, "{trained} training episodes");
     assert_eq!(
         evaluated,
-        1 + 2,
-        "one evaluation at 1000 steps, the final two"
+        2 + 2,
+        "an evaluation of two episodes at 1000 steps, the final two"
     );
+    assert!(stdout.contains("new best policy at step"), "{stdout}");
+    assert!(run.join("checkpoint/policy.safetensors").exists());
     let last_step = episodes
         .iter()
         .map(|e| e["env_steps"].as_u64().unwrap())

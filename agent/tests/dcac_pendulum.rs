@@ -25,6 +25,8 @@ fn dcac_swings_the_delayed_pendulum_up_within_10000_steps() {
         algorithm: Algorithm::Dcac,
         learning_rate: 1e-3,
         reward_scale: 1.0,
+        alpha: 0.2,
+        learn_alpha: true,
         hidden: vec![64, 64],
         batch_size: 128,
         ..LearnerConfig::default()

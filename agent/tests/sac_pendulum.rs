@@ -23,6 +23,7 @@ fn sac(hidden: Vec<i64>) -> Box<dyn Learner> {
     let config = LearnerConfig {
         learning_rate: 1e-3,
         reward_scale: 1.0,
+        alpha: 0.2,
         learn_alpha: true,
         hidden,
         ..LearnerConfig::default()

@@ -38,9 +38,11 @@ impl std::str::FromStr for Algorithm {
 }
 
 /// `[learner]` in the config; defaults are the DCAC paper's (DESIGN.md §7) except the entropy
-/// coefficient, learned from 0.2 towards the target entropy: the paper's fixed α = 1 suits its
-/// MuJoCo rewards, while a racing step earns about 0.15 (0.75 scaled), so a fixed bonus of that
-/// size would outweigh driving.
+/// coefficient, fixed at 0.01. The paper's α = 1 suits its MuJoCo rewards, while a racing step
+/// earns about 0.15 (0.75 scaled). A learned α (from 0.2, target entropy −3) let the entropy
+/// fall to −8 and then pushed α up until each step's soft reward α·H + s·r turned negative:
+/// ending the episode became the best move, and the car learned to stop (two seeded runs,
+/// 20–30k steps in). With α fixed at 0.01 a step is always worth driving.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
@@ -89,8 +91,8 @@ impl Default for LearnerConfig {
             gamma: 0.99,
             tau: 0.005,
             reward_scale: 5.0,
-            alpha: 0.2,
-            learn_alpha: true,
+            alpha: 0.01,
+            learn_alpha: false,
             target_entropy: None,
             hidden: vec![256, 256],
             batch_size: 256,

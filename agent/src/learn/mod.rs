@@ -16,7 +16,7 @@ pub use learner::{Algorithm, Learner, LearnerConfig, Policy, UpdateReport};
 pub use memory::{Batch, ReplayMemory, Transition, Windows};
 pub use sac::Sac;
 pub use train::{
-    Counters, EpisodeReport, Evaluation, POLICY_FILE, PolicyShape, TrainConfig, TrainEnv,
+    Counters, EpisodeReport, Evaluation, POLICY_FILE, PolicyShape, Score, TrainConfig, TrainEnv,
     TrainError, TrainEvent, Trainer, UpdateStats, evaluate, load_policy,
 };
 

@@ -62,7 +62,7 @@ pub struct TrainConfig {
     pub memory_size: usize,
     /// Env steps between evaluations (taken at the next episode end).
     pub eval_every: usize,
-    /// Deterministic episodes per evaluation.
+    /// Deterministic episodes per evaluation; the best evaluation's actor is the run's policy.
     pub eval_episodes: usize,
     /// Deterministic episodes of the final evaluation of the saved policy.
     pub final_eval_episodes: usize,
@@ -103,8 +103,8 @@ impl Default for TrainConfig {
             start_steps: 5_000,
             updates_per_step: 1.0,
             memory_size: 1_000_000,
-            eval_every: 10_000,
-            eval_episodes: 1,
+            eval_every: 5_000,
+            eval_episodes: 5,
             final_eval_episodes: 10,
             eval_start_lateral: 1.0,
             eval_start_heading: 5.0,
@@ -194,6 +194,50 @@ pub struct Counters {
     pub wall_seconds: f64,
     pub next_eval: u64,
     pub next_checkpoint: u64,
+    /// The best evaluation so far, whose actor is the run's policy file.
+    pub best: Option<Score>,
+}
+
+/// How good an evaluation was: its mean return, then (racing) its mean lap time when every
+/// lap finished.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Score {
+    pub mean_return: f64,
+    pub mean_lap_time: Option<f64>,
+    pub env_steps: u64,
+}
+
+impl Score {
+    pub fn of(evaluations: &[Evaluation], env_steps: u64) -> Self {
+        let n = evaluations.len().max(1) as f64;
+        let laps: Vec<f64> = evaluations
+            .iter()
+            .filter_map(|e| e.report.lap_time.filter(|_| e.report.finished))
+            .collect();
+        Self {
+            mean_return: evaluations
+                .iter()
+                .map(|e| e.report.episode_return)
+                .sum::<f64>()
+                / n,
+            mean_lap_time: (!laps.is_empty() && laps.len() == evaluations.len())
+                .then(|| laps.iter().sum::<f64>() / laps.len() as f64),
+            env_steps,
+        }
+    }
+
+    /// A higher mean return (by more than 0.1 %), or the same with faster laps.
+    pub fn beats(&self, other: &Score) -> bool {
+        let margin = 1e-3 * other.mean_return.abs().max(1.0);
+        if (self.mean_return - other.mean_return).abs() > margin {
+            return self.mean_return > other.mean_return;
+        }
+        match (self.mean_lap_time, other.mean_lap_time) {
+            (Some(ours), Some(theirs)) => ours < theirs,
+            (Some(_), None) => true,
+            _ => false,
+        }
+    }
 }
 
 /// What the loop tells its caller.
@@ -202,10 +246,14 @@ pub enum TrainEvent<'a> {
     Evaluation(&'a [Evaluation]),
     Updates(&'a UpdateStats),
     Checkpoint(&'a Path),
+    /// A better evaluation: its actor is now the run's policy file.
+    BestPolicy(&'a Score),
 }
 
-/// The run folder's files.
+/// The run folder's files: the best evaluated policy, the checkpoint (latest learner, memory
+/// and actor).
 pub const POLICY_FILE: &str = "policy.safetensors";
+const LATEST_POLICY_FILE: &str = "checkpoint/policy.safetensors";
 const LEARNER_FILE: &str = "checkpoint/learner.safetensors";
 const MEMORY_FILE: &str = "checkpoint/memory.safetensors";
 const COUNTERS_KEY: &str = "rtrl.counters";
@@ -377,6 +425,12 @@ impl<E: Env> Trainer<E> {
                 self.counters.next_eval += self.config.eval_every as u64;
                 let evaluations = self.evaluate(self.config.eval_episodes)?;
                 on_event(TrainEvent::Evaluation(&evaluations));
+                let score = Score::of(&evaluations, self.counters.env_steps);
+                if self.counters.best.is_none_or(|best| score.beats(&best)) {
+                    self.counters.best = Some(score);
+                    self.write_policy(&self.dir.join(POLICY_FILE))?;
+                    on_event(TrainEvent::BestPolicy(&score));
+                }
             }
             if self.counters.env_steps >= self.counters.next_checkpoint {
                 self.counters.next_checkpoint += self.config.checkpoint_every as u64;
@@ -385,6 +439,9 @@ impl<E: Env> Trainer<E> {
             }
         }
         self.save()?;
+        if self.counters.best.is_none() {
+            self.write_policy(&self.dir.join(POLICY_FILE))?;
+        }
         on_event(TrainEvent::Checkpoint(&self.dir));
         Ok(())
     }
@@ -474,26 +531,32 @@ impl<E: Env> Trainer<E> {
             .collect()
     }
 
-    /// Writes the policy file and the checkpoint (learner, then memory), each atomically.
-    pub fn save(&self) -> Result<(), CheckpointError> {
-        let counters = serde_json::to_string(&self.counters).expect("plain data");
+    fn metadata_now(&self) -> BTreeMap<String, String> {
         let mut metadata = self.metadata.clone();
+        let counters = serde_json::to_string(&self.counters).expect("plain data");
         metadata.insert(COUNTERS_KEY.into(), counters);
+        metadata
+    }
+
+    /// The current actor, with its shape, as a policy file.
+    fn write_policy(&self, path: &Path) -> Result<(), CheckpointError> {
         let shape = PolicyShape {
             observation_dim: self.env.observation_space().float_len(),
             action_dim: self.env.action_space().dim,
             hidden: self.learner.config().hidden.clone(),
         };
-        let mut policy_metadata = metadata.clone();
-        policy_metadata.insert(
+        let mut metadata = self.metadata_now();
+        metadata.insert(
             POLICY_KEY.into(),
             serde_json::to_string(&shape).expect("plain data"),
         );
-        checkpoint::write(
-            &self.dir.join(POLICY_FILE),
-            &self.learner.policy_state(),
-            policy_metadata,
-        )?;
+        checkpoint::write(path, &self.learner.policy_state(), metadata)
+    }
+
+    /// Writes the checkpoint: the latest actor, learner and memory, each atomically.
+    pub fn save(&self) -> Result<(), CheckpointError> {
+        self.write_policy(&self.dir.join(LATEST_POLICY_FILE))?;
+        let metadata = self.metadata_now();
         let mut learner_metadata = metadata.clone();
         learner_metadata.insert(
             LEARNER_KEY.into(),
