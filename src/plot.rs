@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use agent::env::DelayLaw;
 use agent::learn::{EpisodeReport, TrainEnv, UpdateStats};
 use anyhow::Context;
 use capture::Frame;
@@ -289,7 +290,11 @@ fn compare(runs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
             TrainEnv::Pendulum => "pendulum".into(),
         };
         let env = if config.train.delayed {
-            format!("{world}, delayed")
+            format!(
+                "{world}, α {}, ω {}",
+                delay_range(&config.delays.action, 1),
+                delay_range(&config.delays.observation, 0)
+            )
         } else {
             world
         };
@@ -384,6 +389,15 @@ fn compare(runs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
     )?;
     println!("{}", out.display());
     Ok(())
+}
+
+/// The steps a delay law gives, plus `offset` (an action's α is its transmission delay + 1).
+fn delay_range(law: &DelayLaw, offset: usize) -> String {
+    match *law {
+        DelayLaw::Constant { steps } => format!("{}", steps + offset),
+        DelayLaw::Uniform { low, high } => format!("{}–{}", low + offset, high + offset),
+        DelayLaw::Wifi {} => format!("WiFi (+{offset})"),
+    }
 }
 
 /// The pointwise mean of curves evaluated at the same steps (the shortest length wins).

@@ -4,8 +4,11 @@
 use tch::nn::{self, Module};
 use tch::{Device, Tensor};
 
-/// Bounds of the actor's log standard deviation (SAC's reference implementation).
-const LOG_STD_MIN: f64 = -20.0;
+/// Bounds of the actor's log standard deviation. The lower one is −5 (as CleanRL's SAC), not
+/// the reference implementation's −20: on the racing task a fixed small α let the policy's
+/// entropy fall to −9, it stopped exploring, and once it had learned to stop it never tried
+/// to drive again.
+const LOG_STD_MIN: f64 = -5.0;
 const LOG_STD_MAX: f64 = 2.0;
 
 /// The hidden layers `input → hidden…`, each followed by a ReLU, and their output width.
