@@ -42,7 +42,9 @@ impl std::str::FromStr for Algorithm {
 /// earns about 0.15 (0.75 scaled). A learned α (from 0.2, target entropy −3) let the entropy
 /// fall to −8 and then pushed α up until each step's soft reward α·H + s·r turned negative:
 /// ending the episode became the best move, and the car learned to stop (two seeded runs,
-/// 20–30k steps in). With α fixed at 0.01 a step is always worth driving.
+/// 20–30k steps in). With α fixed at 0.01 a step is always worth driving. The learning rate is
+/// 1e-4, not 3e-4: at 3e-4 the critics' error grew with every finish (the 500 of a scaled
+/// finish bonus) and the policy collapsed within 14k steps; at 1e-4 it got further first.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
@@ -87,7 +89,7 @@ impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
             algorithm: Algorithm::Sac,
-            learning_rate: 3e-4,
+            learning_rate: 1e-4,
             gamma: 0.99,
             tau: 0.005,
             reward_scale: 5.0,

@@ -99,7 +99,7 @@ impl Default for TrainConfig {
         Self {
             env: TrainEnv::Sim,
             delayed: false,
-            steps: 100_000,
+            steps: 60_000,
             start_steps: 5_000,
             updates_per_step: 1.0,
             memory_size: 1_000_000,
