@@ -1,18 +1,10 @@
 //! The `rtrl` binary as a user runs it: real process, real files.
 
-use std::process::{Command, Output};
+mod common;
 
-fn rtrl(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rtrl"))
-        .args(args)
-        .env_remove("RTRL_CONFIG")
-        .output()
-        .expect("run the rtrl binary")
-}
+use std::process::Command;
 
-fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes).into_owned()
-}
+use common::{rtrl, text};
 
 #[test]
 fn doctor_proves_libtorch_learns() {

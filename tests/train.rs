@@ -1,19 +1,11 @@
 //! `rtrl train`, `rtrl run` and `rtrl plot` end to end on a small budget: the run folder and its
 //! reports, a resumed run, a policy driven on its own, and clear errors for bad files.
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn rtrl(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rtrl"))
-        .args(args)
-        .output()
-        .expect("rtrl runs")
-}
-
-fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes).into_owned()
-}
+use common::{rtrl, text};
 
 fn lines(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)

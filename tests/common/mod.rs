@@ -1,10 +1,23 @@
-//! Helpers of the tests that run `rtrl sim` on the X display.
+//! Helpers of the tests that run the `rtrl` binary, some of them `rtrl sim` on the X display.
 
 #![allow(dead_code)] // each test binary uses its own share of the helpers
 
 use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
+
+/// Runs the `rtrl` binary to its end (without a config from the environment).
+pub fn rtrl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rtrl"))
+        .args(args)
+        .env_remove("RTRL_CONFIG")
+        .output()
+        .expect("run the rtrl binary")
+}
+
+pub fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
 
 /// Tests that open windows on the shared X display take turns, so that none covers another's.
 static DISPLAY: std::sync::Mutex<()> = std::sync::Mutex::new(());
