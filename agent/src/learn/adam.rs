@@ -131,39 +131,35 @@ mod tests {
 
     use super::*;
 
-    /// The same steps as libtorch's own Adam, to float precision.
+    /// The same steps as libtorch's own Adam, to float precision. (No random draws: lib tests
+    /// run in parallel threads and share libtorch's generator.)
     #[test]
     fn matches_libtorch_adam() {
-        let problem = |seed| {
-            tch::manual_seed(seed);
+        let start = Tensor::linspace(-1.0, 1.5, 6, (Kind::Float, Device::Cpu)).view([3, 2]);
+        let problem = || {
             let store = nn::VarStore::new(Device::Cpu);
-            let weights = store.root().var(
-                "w",
-                &[3, 2],
-                nn::Init::Randn {
-                    mean: 0.0,
-                    stdev: 1.0,
-                },
-            );
-            let inputs = Tensor::randn([16, 3], (Kind::Float, Device::Cpu));
-            (store, weights, inputs)
+            let weights = store.root().var("w", &[3, 2], nn::Init::Const(0.0));
+            tch::no_grad(|| weights.shallow_clone().copy_(&start));
+            (store, weights)
         };
-        let loss = |w: &Tensor, x: &Tensor| x.matmul(w).sin().square().mean(Kind::Float);
-        let (ours_store, ours_w, x) = problem(3);
-        let (reference_store, reference_w, _) = problem(3);
+        let inputs = Tensor::linspace(-2.0, 2.0, 48, (Kind::Float, Device::Cpu)).view([16, 3]);
+        let loss = |w: &Tensor| inputs.matmul(w).sin().square().mean(Kind::Float);
+        let (ours_store, ours_w) = problem();
+        let (reference_store, reference_w) = problem();
         let mut ours = Adam::new(&ours_store, 0.01);
         let mut reference = nn::Adam::default().build(&reference_store, 0.01).unwrap();
         for _ in 0..50 {
-            ours.backward_step(&loss(&ours_w, &x));
-            reference.backward_step(&loss(&reference_w, &x));
+            ours.backward_step(&loss(&ours_w));
+            reference.backward_step(&loss(&reference_w));
         }
+        let moved = (&ours_w - &start).abs().max().double_value(&[]);
         let gap = (&ours_w - &reference_w).abs().max().double_value(&[]);
+        assert!(moved > 0.1, "50 steps of 0.01 move the weights ({moved})");
         assert!(gap < 1e-6, "weights differ by {gap}");
     }
 
     #[test]
     fn state_round_trips() {
-        tch::manual_seed(0);
         let store = nn::VarStore::new(Device::Cpu);
         let w = store.root().var("w", &[4], nn::Init::Const(1.0));
         let mut adam = Adam::new(&store, 0.1);
