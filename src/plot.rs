@@ -11,12 +11,12 @@ use anyhow::Context;
 use capture::Frame;
 use clap::Args;
 use plotters::prelude::*;
+use tracks::Track;
 use tracks::picture::draw_map;
 use tracks::render::Raster;
-use tracks::{Autopilot, CarParams, Track, World};
 
 use crate::config::Config;
-use crate::train::{BEST_LAP_FILE, BestLap, EPISODES_FILE, UPDATES_FILE};
+use crate::train::{BEST_LAP_FILE, BestLap, EPISODES_FILE, UPDATES_FILE, limit_lap_time};
 
 #[derive(Args, Debug)]
 pub struct PlotArgs {
@@ -73,9 +73,7 @@ fn plot_run(run: &Path, out: &Path) -> anyhow::Result<()> {
         return Ok(());
     }
     let track = Arc::new(Track::find(&config.sim.track)?);
-    let limit = Autopilot::new(&World::new(track.clone(), CarParams::default()))
-        .profile()
-        .lap_time;
+    let limit = limit_lap_time(&config.sim.track).context("the track's limit lap")?;
     let curves = out.join("learning.png");
     draw_curves(&curves, &config.sim.track, Some(limit), &episodes, &updates)?;
     println!("{}", curves.display());

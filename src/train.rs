@@ -144,7 +144,7 @@ impl LapSummary {
 }
 
 /// The grip-limited lap time of a synthetic track (`rtrl sim --info`); none for a game map.
-fn limit_lap_time(track: &str) -> Option<f64> {
+pub fn limit_lap_time(track: &str) -> Option<f64> {
     let track = Arc::new(Track::find(track).ok()?);
     Some(
         Autopilot::new(&World::new(track, CarParams::default()))
