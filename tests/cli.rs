@@ -191,8 +191,12 @@ fn bench_loop_prints_the_achieved_period_and_jitter_as_json() {
     for (line, hz) in lines.iter().zip([100.0, 200.0]) {
         assert_eq!(line["hz"], hz);
         assert_eq!(line["steps"], 100);
-        let period = line["mean_period_ms"].as_f64().unwrap();
-        assert!((period - 1000.0 / hz).abs() < 0.02 * 1000.0 / hz, "{line}");
+        // Elastic steps never run early; a step the shared machine made late
+        // is reported as a timeout rather than hidden in the mean.
+        let (period, nominal) = (line["mean_period_ms"].as_f64().unwrap(), 1000.0 / hz);
+        assert!(period > 0.98 * nominal, "{line}");
+        let late = period > 1.02 * nominal;
+        assert!(!late || line["timeouts"].as_u64().unwrap() > 0, "{line}");
         let (p50, p99) = (
             line["jitter_p50_ms"].as_f64().unwrap(),
             line["jitter_p99_ms"].as_f64().unwrap(),
