@@ -8,10 +8,11 @@ use std::time::{Duration, Instant};
 
 use agent::env::sim::RacingSettings;
 use agent::env::{
-    Benchmarks, Delays, Env, EnvError, LiveConfig, LiveRacing, ObservationSpace, Pipeline,
-    RealTimeEnv, RealTimeInterface, ScriptedWorld, SimEnv, follow_the_gap,
+    Benchmarks, Delays, Env, EnvError, ImageShape, LiveConfig, LiveRacing, Observation,
+    ObservationSpace, Pipeline, RealTimeEnv, RealTimeInterface, ScriptedWorld, SimEnv,
+    follow_the_gap,
 };
-use agent::learn::{Algorithm, LearnerConfig, ReplayMemory, Transition, build_learner};
+use agent::learn::{Algorithm, InputShape, LearnerConfig, ReplayMemory, Transition, build_learner};
 use anyhow::Context;
 use capture::WindowError;
 use clap::Args;
@@ -42,7 +43,8 @@ pub struct BenchArgs {
     /// Steps per second of the synthetic env (lidar and images) with the autopilot driving.
     #[arg(long)]
     env: bool,
-    /// SAC updates per second: the lidar MLP (83 inputs, 2 × 256), batch 256, on `--device`.
+    /// Learning: replay-memory sampling, SAC updates (lidar MLP of 83 inputs, 2 × 256, and the
+    /// image CNN), DCAC updates (K = 4); batch 256, on `--device`.
     #[arg(long)]
     learn: bool,
     /// Updates timed by --learn.
@@ -223,27 +225,35 @@ fn bench_sim_env(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Times SAC updates and DCAC updates (K = 4), sampling included, on a memory of random
-/// lidar-sized steps with random delays (ω ∈ 0..2, α ∈ 1..3).
+/// Times replay-memory sampling, SAC updates (lidar MLP and image CNN) and DCAC updates
+/// (K = 4), sampling included, on memories of random steps with random delays (ω ∈ 0..2,
+/// α ∈ 1..3). The CNN update is timed over a tenth of `--updates` (at least 3).
 fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
     const ACTION: usize = 3;
     const WINDOW: usize = 4;
     let device = config.device.resolve().context("choosing the device")?;
     // The lidar observation (83 floats); for DCAC plus a delayed env's 4-action buffer and
-    // one-hot ω and κ, as DelayedEnv lays it out.
+    // one-hot ω and κ, as DelayedEnv lays it out; the image observation of SimEnv.
     let lidar = ObservationSpace::floats(&[("speed", 1), ("lidar", 76), ("actions", 6)]);
     let delayed = lidar
         .clone()
         .and("actions", WINDOW * ACTION)
         .and("omega", 3)
         .and("kappa", 4);
+    let images = ObservationSpace::floats(&[("speed", 1), ("gear", 1), ("rpm", 1), ("actions", 6)])
+        .with_images(ImageShape { depth: 4, side: 64 });
     // The same settings as benches/update_pytorch.py: fixed α = 1.
     let base = LearnerConfig {
         alpha: 1.0,
         learn_alpha: false,
         ..LearnerConfig::default()
     };
-    for (algorithm, space) in [(Algorithm::Sac, lidar), (Algorithm::Dcac, delayed)] {
+    let cnn_updates = (args.updates / 10).max(3);
+    for (name, algorithm, space, updates) in [
+        ("sac", Algorithm::Sac, lidar, args.updates),
+        ("dcac", Algorithm::Dcac, delayed, args.updates),
+        ("sac-cnn", Algorithm::Sac, images, cnn_updates),
+    ] {
         tch::manual_seed(config.seed as i64);
         let learner_config = LearnerConfig {
             algorithm,
@@ -252,17 +262,22 @@ fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
         let (batch, hidden) = (learner_config.batch_size, learner_config.hidden.clone());
         let mut learner =
             build_learner(&space, ACTION, learner_config, device).map_err(anyhow::Error::msg)?;
-        let memory = random_memory(space.float_len(), ACTION, config.seed);
+        let memory = random_memory(&space, ACTION, config.seed);
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed + 1);
-        for _ in 0..20 {
+        let samples = 200;
+        let started = Instant::now();
+        for _ in 0..samples {
+            memory.sample(batch, &mut rng, device);
+        }
+        let sample_us = started.elapsed().as_secs_f64() * 1e6 / f64::from(samples);
+        for _ in 0..updates.min(20) {
             learner.update(&memory, &mut rng);
         }
         let started = Instant::now();
-        for _ in 0..args.updates {
+        for _ in 0..updates {
             learner.update(&memory, &mut rng);
         }
-        let per_second = args.updates as f64 / started.elapsed().as_secs_f64();
-        let name = format!("{algorithm:?}").to_lowercase();
+        let per_second = updates as f64 / started.elapsed().as_secs_f64();
         let window = if algorithm == Algorithm::Dcac {
             WINDOW
         } else {
@@ -271,49 +286,77 @@ fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
         if args.json {
             println!(
                 "{}",
-                json!({"learn": name, "observation": space.float_len(), "action": ACTION,
+                json!({"learn": name, "observation": space.to_string(), "action": ACTION,
                        "window": window, "batch": batch, "hidden": hidden,
-                       "device": format!("{device:?}"), "updates": args.updates,
-                       "updates_per_second": per_second})
+                       "device": format!("{device:?}"), "updates": updates,
+                       "updates_per_second": per_second, "sample_us": sample_us,
+                       "memory_bytes_per_step": memory.memory_bytes() / MEMORY_STEPS})
             );
         } else {
             println!(
-                "{name} update ({} → {hidden:?}, batch {batch}, window {window}) on {device:?}: \
-                 {per_second:.0} updates/s",
-                space.float_len()
+                "{name} update ({space} → {hidden:?}, batch {batch}, window {window}) on \
+                 {device:?}: {per_second:.1} updates/s; sampling a batch {sample_us:.0} µs; \
+                 memory {} bytes a step",
+                memory.memory_bytes() / MEMORY_STEPS
             );
         }
     }
     Ok(())
 }
 
-/// 10,000 random steps in episodes of 200, with random delays.
-fn random_memory(observation_dim: usize, action_dim: usize, seed: u64) -> ReplayMemory {
+/// Steps in the memories `rtrl bench --learn` samples from.
+const MEMORY_STEPS: usize = 10_000;
+
+/// [`MEMORY_STEPS`] random steps in episodes of 200, with random delays; image stacks move on
+/// by one random frame a step, as an env's do.
+fn random_memory(space: &ObservationSpace, action_dim: usize, seed: u64) -> ReplayMemory {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut memory = ReplayMemory::new(10_000, observation_dim, action_dim);
-    let random = |n: usize, rng: &mut ChaCha8Rng| -> Vec<f32> {
+    let mut memory = ReplayMemory::new(MEMORY_STEPS, InputShape::from(space), action_dim);
+    let floats = |rng: &mut ChaCha8Rng, n: usize| -> Vec<f32> {
         (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
     };
-    for k in 0..10_000 {
-        let (observation, action, next) = (
-            random(observation_dim, &mut rng),
-            random(action_dim, &mut rng),
-            random(observation_dim, &mut rng),
-        );
+    let frame_len = space.images.map_or(0, |shape| shape.side * shape.side);
+    let stack = |rng: &mut ChaCha8Rng, previous: Option<&Vec<u8>>| {
+        let shape = space.images?;
+        let fresh: Vec<u8> = (0..frame_len).map(|_| rng.random()).collect();
+        Some(match previous {
+            Some(previous) => [&previous[frame_len..], &fresh].concat(),
+            None => fresh.repeat(shape.depth),
+        })
+    };
+    let mut observation = Observation {
+        floats: floats(&mut rng, space.float_len()),
+        images: stack(&mut rng, None),
+    };
+    for k in 0..MEMORY_STEPS {
+        let action = floats(&mut rng, action_dim);
+        let next = Observation {
+            floats: floats(&mut rng, space.float_len()),
+            images: stack(&mut rng, observation.images.as_ref()),
+        };
         let delays = Delays {
             omega: rng.random_range(0..=2),
             alpha: rng.random_range(1..=3),
             kappa: 0,
         };
+        let end = k % 200 == 199;
         memory.push(&Transition {
             observation: &observation,
             action: &action,
             reward: f64::from(action[0]),
             next_observation: &next,
             terminal: false,
-            end: k % 200 == 199,
+            end,
             delays: Some(delays),
         });
+        observation = if end {
+            Observation {
+                floats: floats(&mut rng, space.float_len()),
+                images: stack(&mut rng, None),
+            }
+        } else {
+            next
+        };
     }
     memory
 }

@@ -8,8 +8,8 @@ use std::sync::atomic::AtomicBool;
 
 use agent::env::{Env, Pendulum};
 use agent::learn::{
-    Learner, LearnerConfig, POLICY_FILE, Sac, TrainConfig, TrainEvent, Trainer, evaluate,
-    load_policy,
+    InputShape, Learner, LearnerConfig, POLICY_FILE, Sac, TrainConfig, TrainEvent, Trainer,
+    evaluate, load_policy,
 };
 use tch::{Device, Tensor};
 
@@ -30,7 +30,7 @@ fn sac(hidden: Vec<i64>) -> Box<dyn Learner> {
     };
     Box::new(
         Sac::new(
-            env.observation_space().float_len(),
+            InputShape::from(&env.observation_space()),
             env.action_space().dim,
             config,
             Device::Cpu,

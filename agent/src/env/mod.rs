@@ -38,7 +38,7 @@ pub struct Segment {
 }
 
 /// The shape of an image stack.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ImageShape {
     pub depth: usize,
     pub side: usize,

@@ -52,6 +52,7 @@ fn to_bytes(tensor: &Tensor) -> Bytes {
     let (dtype, kind) = match tensor.kind() {
         Kind::Int64 => (Dtype::I64, Kind::Int64),
         Kind::Double => (Dtype::F64, Kind::Double),
+        Kind::Uint8 => (Dtype::U8, Kind::Uint8),
         _ => (Dtype::F32, Kind::Float),
     };
     let tensor = tensor.to_kind(kind);
@@ -174,12 +175,14 @@ mod tests {
         let path = folder.join("x.safetensors");
         let weights = Tensor::from_slice(&[1.5f32, -2.0, 3.25, 0.0]).view([2, 2]);
         let steps = Tensor::from(7i64);
+        let frame = Tensor::from_slice(&[0u8, 7, 255]);
         let metadata = BTreeMap::from([("rtrl".to_string(), "{\"a\":1}".to_string())]);
         write(
             &path,
             &[
                 ("w".into(), weights.shallow_clone()),
                 ("steps".into(), steps),
+                ("frame".into(), frame),
             ],
             metadata,
         )
@@ -193,6 +196,9 @@ mod tests {
             [1.5, -2.0, 3.25, 0.0]
         );
         assert_eq!(file.tensors["steps"].int64_value(&[]), 7);
+        let frame = &file.tensors["frame"];
+        assert_eq!(frame.kind(), Kind::Uint8, "image bytes stay bytes");
+        assert_eq!(Vec::<u8>::try_from(frame).unwrap(), [0, 7, 255]);
         assert!(!folder.join("x.safetensors.partial").exists());
 
         let contents = fs::read(&path).unwrap();

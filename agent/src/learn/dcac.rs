@@ -8,7 +8,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::learner::{Algorithm, Learner, LearnerConfig, NetworkState, Networks, UpdateReport};
 use super::memory::{ReplayMemory, Windows};
-use super::model::VCritic;
+use super::model::{InputShape, Observations, VCritic};
 use crate::env::ObservationSpace;
 
 /// Def. 11–12, the longest valid sub-trajectory: state i (1 ≤ i ≤ K) shows nothing of the
@@ -141,10 +141,9 @@ impl Dcac {
             Algorithm::Dcac => buffer.len,
             Algorithm::Sac => return Err("Dcac::new is for algorithm rtac or dcac".into()),
         };
-        let observation_dim = space.float_len();
-        let hidden = config.hidden.clone();
-        let nets = Networks::new(observation_dim, action_dim, &config, device, |path| {
-            VCritic::new(path, observation_dim as i64, &hidden)
+        let architecture = config.architecture(InputShape::from(space));
+        let nets = Networks::new(&architecture, action_dim, &config, device, |path| {
+            VCritic::new(path, &architecture)
         })
         .map_err(|e| e.to_string())?;
         Ok(Self {
@@ -160,27 +159,28 @@ impl Dcac {
         self.window
     }
 
-    /// x*₁ … x*_K (`[B, K, obs]`) and log π(a*ᵢ|x*ᵢ) for i = 0 … K−1 (`[B, K]`): a*₀ ~ π(·|x₀),
+    /// x*₁ … x*_K (`[B, K, …]`) and log π(a*ᵢ|x*ᵢ) for i = 0 … K−1 (`[B, K]`): a*₀ ~ π(·|x₀),
     /// then each x*ᵢ is xᵢ with the i newest buffered actions — a₀ … a_{i−1}, chosen from x₀
     /// on — replaced by a*₀ … a*_{i−1}, and a*ᵢ ~ π(·|x*ᵢ). Gradients flow through the a*.
-    fn resample(&self, windows: &Windows) -> (Tensor, Tensor) {
+    /// Only the floats change: the images of x*ᵢ are those of xᵢ.
+    fn resample(&self, windows: &Windows) -> (Observations, Tensor) {
         let mut state = windows.first.shallow_clone();
         let mut resampled = Vec::with_capacity(self.window);
         let mut log_probs = Vec::with_capacity(self.window);
-        let mut states = Vec::with_capacity(self.window);
+        let mut floats = Vec::with_capacity(self.window);
         for i in 0..self.window {
             let (action, log_prob) = self.nets.actor.sample(&state);
             resampled.push(action);
             log_probs.push(log_prob);
-            state = self
-                .buffer
-                .replace_newest(&windows.next.select(1, i as i64), &resampled);
-            states.push(state.shallow_clone());
+            let next = windows.next.select(1, i as i64);
+            state = next.with_floats(self.buffer.replace_newest(&next.floats, &resampled));
+            floats.push(state.floats.shallow_clone());
         }
-        (Tensor::stack(&states, 1), Tensor::stack(&log_probs, 1))
+        let states = windows.next.with_floats(Tensor::stack(&floats, 1));
+        (states, Tensor::stack(&log_probs, 1))
     }
 
-    fn min_v(critics: &[VCritic; 2], states: &Tensor) -> Tensor {
+    fn min_v(critics: &[VCritic; 2], states: &Observations) -> Tensor {
         critics[0]
             .forward(states)
             .minimum(&critics[1].forward(states))
@@ -364,8 +364,14 @@ mod tests {
         ])
         .view([1, 3, 6]);
         let windows = Windows {
-            first: x,
-            next: next.shallow_clone(),
+            first: Observations {
+                floats: x,
+                images: None,
+            },
+            next: Observations {
+                floats: next,
+                images: None,
+            },
             actions: Tensor::zeros([1, 3, 1], (Kind::Float, Device::Cpu)),
             rewards: Tensor::zeros([1, 3], (Kind::Float, Device::Cpu)),
             terminals: Tensor::zeros([1, 3], (Kind::Float, Device::Cpu)),
@@ -374,9 +380,9 @@ mod tests {
             alpha: Tensor::ones([1, 3], (Kind::Int64, Device::Cpu)),
         };
         let (states, log_probs) = dcac.resample(&windows);
-        assert_eq!(states.size(), [1, 3, 6]);
+        assert_eq!(states.floats.size(), [1, 3, 6]);
         assert_eq!(log_probs.size(), [1, 3]);
-        let s = Vec::<f32>::try_from(states.flatten(0, -1)).unwrap();
+        let s = Vec::<f32>::try_from(states.floats.flatten(0, -1)).unwrap();
         let a = [s[4], s[10], s[16]]; // a*₀ is the newest action of x*₁, and so on.
         assert_eq!(&s[0..4], &[20.0, 21.0, 2.0, 3.0]);
         assert_eq!(&s[6..9], &[30.0, 31.0, 3.0]);

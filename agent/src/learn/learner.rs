@@ -10,7 +10,8 @@ use tch::{Device, Kind, Tensor, nn};
 
 use super::adam::Adam;
 use super::memory::ReplayMemory;
-use super::model::Actor;
+use super::model::{Actor, Architecture, CnnShape, InputShape};
+use crate::env::Observation;
 
 /// Which algorithm learns.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
@@ -64,6 +65,8 @@ pub struct LearnerConfig {
     pub target_entropy: Option<f64>,
     /// Hidden layer widths of every network.
     pub hidden: Vec<i64>,
+    /// The CNN each network puts before its hidden layers for the image pipeline.
+    pub cnn: CnnShape,
     pub batch_size: usize,
 }
 
@@ -81,7 +84,16 @@ impl LearnerConfig {
         if self.alpha <= 0.0 || self.learning_rate <= 0.0 {
             return Err("[learner] alpha and learning_rate must be positive".into());
         }
-        Ok(())
+        self.cnn.validate()
+    }
+
+    /// The networks this config builds for observations of `input`.
+    pub fn architecture(&self, input: InputShape) -> Architecture {
+        Architecture {
+            input,
+            hidden: self.hidden.clone(),
+            cnn: self.cnn.clone(),
+        }
     }
 }
 
@@ -97,6 +109,7 @@ impl Default for LearnerConfig {
             learn_alpha: false,
             target_entropy: None,
             hidden: vec![256, 256],
+            cnn: CnnShape::default(),
             batch_size: 256,
         }
     }
@@ -124,7 +137,7 @@ pub trait Learner {
     fn networks_mut(&mut self) -> &mut dyn NetworkState;
 
     /// The action for one observation: sampled while exploring, the mode when evaluating.
-    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32> {
+    fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32> {
         self.networks().act(observation, deterministic)
     }
     /// Every network, target, α and optimiser moment, named: what a checkpoint saves.
@@ -143,7 +156,7 @@ pub trait Learner {
 
 /// What every learner's [`Networks`] offer, whatever their critics.
 pub trait NetworkState {
-    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32>;
+    fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32>;
     fn state(&self) -> Vec<(String, Tensor)>;
     fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String>;
     fn policy_state(&self) -> Vec<(String, Tensor)>;
@@ -205,7 +218,7 @@ pub struct Networks<C> {
 impl<C> Networks<C> {
     /// `critic(path)` builds one critic under `path`.
     pub fn new(
-        observation_dim: usize,
+        architecture: &Architecture,
         action_dim: usize,
         config: &LearnerConfig,
         device: Device,
@@ -214,8 +227,7 @@ impl<C> Networks<C> {
         let actor_store = nn::VarStore::new(device);
         let actor = Actor::new(
             &(actor_store.root() / "actor"),
-            observation_dim as i64,
-            &config.hidden,
+            architecture,
             action_dim as i64,
         );
         let twin = |store: &nn::VarStore| {
@@ -272,7 +284,7 @@ impl<C> Networks<C> {
 }
 
 impl<C> NetworkState for Networks<C> {
-    fn act(&self, observation: &[f32], deterministic: bool) -> Vec<f32> {
+    fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32> {
         self.actor.act(observation, deterministic, self.device)
     }
 
@@ -339,19 +351,13 @@ pub struct Policy {
 
 impl Policy {
     pub fn new(
-        observation_dim: usize,
+        architecture: &Architecture,
         action_dim: usize,
-        hidden: &[i64],
         weights: &HashMap<String, Tensor>,
         device: Device,
     ) -> Result<Self, String> {
         let mut store = nn::VarStore::new(device);
-        let actor = Actor::new(
-            &(store.root() / "actor"),
-            observation_dim as i64,
-            hidden,
-            action_dim as i64,
-        );
+        let actor = Actor::new(&(store.root() / "actor"), architecture, action_dim as i64);
         load_store(&store, "", weights)?;
         store.freeze();
         Ok(Self {
@@ -362,7 +368,7 @@ impl Policy {
     }
 
     /// tanh(μ(x)): the policy's mode.
-    pub fn act(&self, observation: &[f32]) -> Vec<f32> {
+    pub fn act(&self, observation: &Observation) -> Vec<f32> {
         self.actor.act(observation, true, self.device)
     }
 }

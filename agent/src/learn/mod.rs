@@ -14,6 +14,7 @@ pub use checkpoint::{CheckpointError, TensorFile};
 pub use dcac::Dcac;
 pub use learner::{Algorithm, Learner, LearnerConfig, Policy, UpdateReport};
 pub use memory::{Batch, ReplayMemory, Transition, Windows};
+pub use model::{CnnShape, InputShape, Observations};
 pub use sac::Sac;
 pub use train::{
     Counters, EpisodeReport, Evaluation, POLICY_FILE, PolicyShape, Score, TrainConfig, TrainEnv,
@@ -29,15 +30,18 @@ pub fn build_learner(
     config: LearnerConfig,
     device: tch::Device,
 ) -> Result<Box<dyn Learner>, String> {
-    if space.images.is_some() {
-        return Err(
-            "the learners take float observations for now (no CNN yet): use pipeline = \"lidar\""
-                .into(),
-        );
+    if let Some(images) = space.images
+        && config.cnn.output_side(images.side).is_none()
+    {
+        return Err(format!(
+            "[learner.cnn] kernels {:?} (stride 2) do not fit images of {} pixels",
+            config.cnn.kernels, images.side
+        ));
     }
     Ok(match config.algorithm {
         Algorithm::Sac => Box::new(
-            Sac::new(space.float_len(), action_dim, config, device).map_err(|e| e.to_string())?,
+            Sac::new(InputShape::from(space), action_dim, config, device)
+                .map_err(|e| e.to_string())?,
         ),
         Algorithm::Rtac | Algorithm::Dcac => {
             Box::new(Dcac::new(space, action_dim, config, device)?)

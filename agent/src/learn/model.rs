@@ -1,8 +1,12 @@
-//! The networks: MLP bodies, the tanh-squashed Gaussian actor and the twin Q critics of SAC
-//! (DESIGN.md §7).
+//! The networks (DESIGN.md §7): an input encoder (the floats as they are, or a CNN over the
+//! image stack beside them), MLP bodies, the tanh-squashed Gaussian actor, the Q critics of SAC
+//! and the state-value critics of RTAC and DCAC. Every network has an encoder of its own.
 
+use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
+
+use crate::env::{ImageShape, Observation, ObservationSpace};
 
 /// Bounds of the actor's log standard deviation. The lower one is −5 (as CleanRL's SAC), not
 /// the reference implementation's −20: on the racing task a fixed small α let the policy's
@@ -10,6 +14,194 @@ use tch::{Device, Tensor};
 /// to drive again.
 const LOG_STD_MIN: f64 = -5.0;
 const LOG_STD_MAX: f64 = 2.0;
+
+/// What a network reads: a float vector and, for the image pipeline, a stack of grey images.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InputShape {
+    pub floats: usize,
+    pub images: Option<ImageShape>,
+}
+
+impl InputShape {
+    /// A float vector alone.
+    pub fn floats(floats: usize) -> Self {
+        Self {
+            floats,
+            images: None,
+        }
+    }
+}
+
+impl From<&ObservationSpace> for InputShape {
+    fn from(space: &ObservationSpace) -> Self {
+        Self {
+            floats: space.float_len(),
+            images: space.images,
+        }
+    }
+}
+
+/// The convolutions over an image stack: channels and kernel sizes, each layer of stride 2
+/// and followed by a ReLU.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CnnShape {
+    pub channels: Vec<i64>,
+    pub kernels: Vec<i64>,
+}
+
+impl Default for CnnShape {
+    /// The reference game system's CNN: 64/64/128/128 channels, kernels 8/4/4/4.
+    fn default() -> Self {
+        Self {
+            channels: vec![64, 64, 128, 128],
+            kernels: vec![8, 4, 4, 4],
+        }
+    }
+}
+
+impl CnnShape {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.channels.is_empty()
+            || self.channels.len() != self.kernels.len()
+            || self.channels.iter().chain(&self.kernels).any(|&v| v <= 0)
+        {
+            return Err(format!(
+                "[learner.cnn] needs as many positive channels as kernels (channels {:?}, kernels {:?})",
+                self.channels, self.kernels
+            ));
+        }
+        Ok(())
+    }
+
+    /// Side of the last feature map for images of `side` pixels, if every layer fits.
+    pub fn output_side(&self, side: usize) -> Option<i64> {
+        self.kernels.iter().try_fold(side as i64, |side, &kernel| {
+            (side >= kernel).then_some((side - kernel) / 2 + 1)
+        })
+    }
+}
+
+/// A batch of observations as the networks take them: floats `[…, floats]` and grey images
+/// `[…, depth, side, side]` as bytes (the encoder divides them by 256).
+#[derive(Debug)]
+pub struct Observations {
+    pub floats: Tensor,
+    pub images: Option<Tensor>,
+}
+
+impl Observations {
+    /// One observation of `shape` as a batch of one.
+    pub fn one(observation: &Observation, shape: &InputShape, device: Device) -> Self {
+        let images = shape.images.map(|images| {
+            let bytes = observation
+                .images
+                .as_deref()
+                .expect("an image observation has images");
+            let (depth, side) = (images.depth as i64, images.side as i64);
+            Tensor::from_slice(bytes)
+                .view([1, depth, side, side])
+                .to_device(device)
+        });
+        Self {
+            floats: Tensor::from_slice(&observation.floats)
+                .to_device(device)
+                .unsqueeze(0),
+            images,
+        }
+    }
+
+    pub fn shallow_clone(&self) -> Self {
+        self.with_floats(self.floats.shallow_clone())
+    }
+
+    /// The same observations with other floats (a DCAC state with resampled actions).
+    pub fn with_floats(&self, floats: Tensor) -> Self {
+        Self {
+            floats,
+            images: self.images.as_ref().map(Tensor::shallow_clone),
+        }
+    }
+
+    /// Entry `index` along the batch dimension `dim` of every part.
+    pub fn select(&self, dim: i64, index: i64) -> Self {
+        Self {
+            floats: self.floats.select(dim, index),
+            images: self.images.as_ref().map(|t| t.select(dim, index)),
+        }
+    }
+
+    pub fn detach(&self) -> Self {
+        Self {
+            floats: self.floats.detach(),
+            images: self.images.as_ref().map(Tensor::detach),
+        }
+    }
+}
+
+/// Features of an observation: its floats, after the CNN's features when it has images.
+#[derive(Debug)]
+pub struct Encoder {
+    cnn: Option<nn::Sequential>,
+    /// Features it produces.
+    pub width: i64,
+}
+
+impl Encoder {
+    pub fn new(path: &nn::Path, input: &InputShape, cnn: &CnnShape) -> Self {
+        let Some(images) = input.images else {
+            return Self {
+                cnn: None,
+                width: input.floats as i64,
+            };
+        };
+        let side = cnn
+            .output_side(images.side)
+            .expect("the CNN fits the images (checked by build_learner)");
+        let mut net = nn::seq();
+        let mut channels = images.depth as i64;
+        for (k, (&out, &kernel)) in cnn.channels.iter().zip(&cnn.kernels).enumerate() {
+            let conv = nn::ConvConfig {
+                stride: 2,
+                ..Default::default()
+            };
+            net = net
+                .add(nn::conv2d(
+                    path / format!("conv{k}"),
+                    channels,
+                    out,
+                    kernel,
+                    conv,
+                ))
+                .add_fn(|x| x.relu());
+            channels = out;
+        }
+        Self {
+            cnn: Some(net),
+            width: channels * side * side + input.floats as i64,
+        }
+    }
+
+    /// `[…, width]` features of observations with any leading dimensions.
+    pub fn forward(&self, x: &Observations) -> Tensor {
+        let (Some(cnn), Some(images)) = (&self.cnn, &x.images) else {
+            assert!(
+                self.cnn.is_none(),
+                "a network with a CNN was given observations without images"
+            );
+            return x.floats.shallow_clone();
+        };
+        let size = images.size();
+        let leading = &size[..size.len() - 3];
+        let pixels = images
+            .flatten(0, leading.len() as i64 - 1)
+            .to_kind(Kind::Float)
+            / 256.0;
+        let features = cnn.forward(&pixels).flatten(1, -1);
+        let features = features.view([leading, &[features.size()[1]]].concat().as_slice());
+        Tensor::cat(&[features, x.floats.shallow_clone()], -1)
+    }
+}
 
 /// The hidden layers `input → hidden…`, each followed by a ReLU, and their output width.
 fn hidden_layers(path: &nn::Path, input: i64, hidden: &[i64]) -> (nn::Sequential, i64) {
@@ -29,32 +221,66 @@ fn hidden_layers(path: &nn::Path, input: i64, hidden: &[i64]) -> (nn::Sequential
     (net, width)
 }
 
-/// `input → hidden… → output`, ReLU between layers, none after the last.
-pub fn mlp(path: &nn::Path, input: i64, hidden: &[i64], output: i64) -> nn::Sequential {
-    let (net, width) = hidden_layers(path, input, hidden);
-    net.add(nn::linear(path / "out", width, output, Default::default()))
+/// What every network is built from: the input it reads, its hidden widths and its CNN.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Architecture {
+    pub input: InputShape,
+    pub hidden: Vec<i64>,
+    pub cnn: CnnShape,
+}
+
+/// An encoder followed by hidden layers: the body every network starts with. `extra` floats
+/// (SAC's action) join the encoder's features.
+#[derive(Debug)]
+struct Body {
+    encoder: Encoder,
+    hidden: nn::Sequential,
+    width: i64,
+}
+
+impl Body {
+    fn new(path: &nn::Path, architecture: &Architecture, extra: i64) -> Self {
+        let encoder = Encoder::new(&(path / "encoder"), &architecture.input, &architecture.cnn);
+        let (hidden, width) = hidden_layers(path, encoder.width + extra, &architecture.hidden);
+        Self {
+            encoder,
+            hidden,
+            width,
+        }
+    }
+
+    fn forward(&self, x: &Observations, extra: Option<&Tensor>) -> Tensor {
+        let features = self.encoder.forward(x);
+        let features = match extra {
+            Some(extra) => Tensor::cat(&[&features, extra], -1),
+            None => features,
+        };
+        self.hidden.forward(&features)
+    }
 }
 
 /// π(a|s): a Gaussian over pre-squash actions u, squashed by tanh into [-1, 1].
 #[derive(Debug)]
 pub struct Actor {
-    body: nn::Sequential,
+    input: InputShape,
+    body: Body,
     mean: nn::Linear,
     log_std: nn::Linear,
 }
 
 impl Actor {
-    pub fn new(path: &nn::Path, observation: i64, hidden: &[i64], action: i64) -> Self {
-        let (body, width) = hidden_layers(&(path / "body"), observation, hidden);
+    pub fn new(path: &nn::Path, architecture: &Architecture, action: i64) -> Self {
+        let body = Body::new(&(path / "body"), architecture, 0);
         Self {
+            input: architecture.input,
+            mean: nn::linear(path / "mean", body.width, action, Default::default()),
+            log_std: nn::linear(path / "log_std", body.width, action, Default::default()),
             body,
-            mean: nn::linear(path / "mean", width, action, Default::default()),
-            log_std: nn::linear(path / "log_std", width, action, Default::default()),
         }
     }
 
-    fn gaussian(&self, observation: &Tensor) -> (Tensor, Tensor) {
-        let features = self.body.forward(observation);
+    fn gaussian(&self, observation: &Observations) -> (Tensor, Tensor) {
+        let features = self.body.forward(observation, None);
         let log_std = self
             .log_std
             .forward(&features)
@@ -65,7 +291,7 @@ impl Actor {
     /// A reparameterised sample a = tanh(μ + σε) and its log-probability
     /// log π(a|s) = Σ [log N(u; μ, σ) − log(1 − tanh²u)] (SAC, Haarnoja et al. 2018, eq. 21),
     /// with log(1 − tanh²u) = 2(log 2 − u − softplus(−2u)) for numerical stability.
-    pub fn sample(&self, observation: &Tensor) -> (Tensor, Tensor) {
+    pub fn sample(&self, observation: &Observations) -> (Tensor, Tensor) {
         let (mean, log_std) = self.gaussian(observation);
         let noise = mean.randn_like();
         let u = &mean + log_std.exp() * &noise;
@@ -74,21 +300,19 @@ impl Actor {
         let squash_correction: Tensor =
             (std::f64::consts::LN_2 - &u - (&u * -2.0).softplus()) * 2.0;
         let log_prob =
-            (gaussian_log_prob - squash_correction).sum_dim_intlist(-1, false, tch::Kind::Float);
+            (gaussian_log_prob - squash_correction).sum_dim_intlist(-1, false, Kind::Float);
         (u.tanh(), log_prob)
     }
 
     /// The policy's mode, tanh(μ): what evaluation and `rtrl run` drive with.
-    pub fn deterministic(&self, observation: &Tensor) -> Tensor {
+    pub fn deterministic(&self, observation: &Observations) -> Tensor {
         self.gaussian(observation).0.tanh()
     }
 
     /// The action for one observation, sampled or the mode.
-    pub fn act(&self, observation: &[f32], deterministic: bool, device: Device) -> Vec<f32> {
+    pub fn act(&self, observation: &Observation, deterministic: bool, device: Device) -> Vec<f32> {
         tch::no_grad(|| {
-            let input = Tensor::from_slice(observation)
-                .to_device(device)
-                .unsqueeze(0);
+            let input = Observations::one(observation, &self.input, device);
             let action = if deterministic {
                 self.deterministic(&input)
             } else {
@@ -100,42 +324,50 @@ impl Actor {
     }
 }
 
-/// Q(s, a): an MLP over the observation and the action side by side.
+/// Q(s, a): the observation's features and the action side by side, through an MLP.
 #[derive(Debug)]
 pub struct QCritic {
-    net: nn::Sequential,
+    body: Body,
+    out: nn::Linear,
 }
 
 impl QCritic {
-    pub fn new(path: &nn::Path, observation: i64, action: i64, hidden: &[i64]) -> Self {
+    pub fn new(path: &nn::Path, architecture: &Architecture, action: i64) -> Self {
+        let body = Body::new(path, architecture, action);
         Self {
-            net: mlp(path, observation + action, hidden, 1),
+            out: nn::linear(path / "out", body.width, 1, Default::default()),
+            body,
         }
     }
 
     /// Q(s, a), shape `[batch]`.
-    pub fn forward(&self, observation: &Tensor, action: &Tensor) -> Tensor {
-        self.net
-            .forward(&Tensor::cat(&[observation, action], -1))
+    pub fn forward(&self, observation: &Observations, action: &Tensor) -> Tensor {
+        self.out
+            .forward(&self.body.forward(observation, Some(action)))
             .squeeze_dim(-1)
     }
 }
 
-/// V(x): an MLP over the (augmented) observation, for RTAC and DCAC.
+/// V(x): the (augmented) observation's features through an MLP, for RTAC and DCAC.
 #[derive(Debug)]
 pub struct VCritic {
-    net: nn::Sequential,
+    body: Body,
+    out: nn::Linear,
 }
 
 impl VCritic {
-    pub fn new(path: &nn::Path, observation: i64, hidden: &[i64]) -> Self {
+    pub fn new(path: &nn::Path, architecture: &Architecture) -> Self {
+        let body = Body::new(path, architecture, 0);
         Self {
-            net: mlp(path, observation, hidden, 1),
+            out: nn::linear(path / "out", body.width, 1, Default::default()),
+            body,
         }
     }
 
-    /// V(x) over the last dimension: `[…, obs]` → `[…]`.
-    pub fn forward(&self, observation: &Tensor) -> Tensor {
-        self.net.forward(observation).squeeze_dim(-1)
+    /// V(x) over any leading dimensions: `[…]`.
+    pub fn forward(&self, observation: &Observations) -> Tensor {
+        self.out
+            .forward(&self.body.forward(observation, None))
+            .squeeze_dim(-1)
     }
 }

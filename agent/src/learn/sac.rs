@@ -7,7 +7,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::learner::{Learner, LearnerConfig, NetworkState, Networks, UpdateReport};
 use super::memory::{Batch, ReplayMemory};
-use super::model::QCritic;
+use super::model::{InputShape, Observations, QCritic};
 
 pub struct Sac {
     config: LearnerConfig,
@@ -16,15 +16,14 @@ pub struct Sac {
 
 impl Sac {
     pub fn new(
-        observation_dim: usize,
+        input: InputShape,
         action_dim: usize,
         config: LearnerConfig,
         device: Device,
     ) -> Result<Self, tch::TchError> {
-        let (o, a) = (observation_dim as i64, action_dim as i64);
-        let hidden = config.hidden.clone();
-        let nets = Networks::new(observation_dim, action_dim, &config, device, |path| {
-            QCritic::new(path, o, a, &hidden)
+        let architecture = config.architecture(input);
+        let nets = Networks::new(&architecture, action_dim, &config, device, |path| {
+            QCritic::new(path, &architecture, action_dim as i64)
         })?;
         Ok(Self { config, nets })
     }
@@ -34,7 +33,7 @@ impl Sac {
     }
 
     /// min_j Q_j(s, a) of a pair of critics.
-    fn min_q(critics: &[QCritic; 2], observation: &Tensor, action: &Tensor) -> Tensor {
+    fn min_q(critics: &[QCritic; 2], observation: &Observations, action: &Tensor) -> Tensor {
         critics[0]
             .forward(observation, action)
             .minimum(&critics[1].forward(observation, action))

@@ -20,7 +20,8 @@ use tch::Device;
 use super::checkpoint::{self, CheckpointError, TensorFile};
 use super::learner::{Learner, LearnerConfig, Policy, UpdateReport};
 use super::memory::{ReplayMemory, Transition};
-use crate::env::{Env, EnvError};
+use super::model::{Architecture, CnnShape, InputShape};
+use crate::env::{Env, EnvError, ImageShape, Observation};
 
 /// The env `rtrl train` learns in.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
@@ -142,7 +143,7 @@ pub struct Evaluation {
 /// Runs one episode choosing actions with `act`.
 pub fn evaluate<E: Env>(
     env: &mut E,
-    mut act: impl FnMut(&[f32]) -> Vec<f32>,
+    mut act: impl FnMut(&Observation) -> Vec<f32>,
     seed: Option<u64>,
 ) -> Result<Evaluation, EnvError> {
     let (mut observation, info) = env.reset(seed)?;
@@ -154,7 +155,7 @@ pub fn evaluate<E: Env>(
         positions: info.position.into_iter().collect(),
     };
     loop {
-        let step = env.step(&act(&observation.floats))?;
+        let step = env.step(&act(&observation))?;
         let report = &mut evaluation.report;
         report.episode_return += step.reward;
         report.length += 1;
@@ -267,8 +268,26 @@ const EVAL_SEED: u64 = 1 << 40;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PolicyShape {
     pub observation_dim: usize,
+    /// The image stack it reads (image pipeline).
+    #[serde(default)]
+    pub images: Option<ImageShape>,
     pub action_dim: usize,
     pub hidden: Vec<i64>,
+    #[serde(default)]
+    pub cnn: CnnShape,
+}
+
+impl PolicyShape {
+    fn architecture(&self) -> Architecture {
+        Architecture {
+            input: InputShape {
+                floats: self.observation_dim,
+                images: self.images,
+            },
+            hidden: self.hidden.clone(),
+            cnn: self.cnn.clone(),
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -314,7 +333,7 @@ impl<E: Env> Trainer<E> {
         let space = env.observation_space();
         let memory = ReplayMemory::new(
             config.memory_size,
-            space.float_len(),
+            InputShape::from(&space),
             env.action_space().dim,
         );
         let counters = Counters {
@@ -472,14 +491,14 @@ impl<E: Env> Trainer<E> {
                     .map(|_| rng.random_range(-1.0..=1.0))
                     .collect()
             } else {
-                self.learner.act(&observation.floats, false)
+                self.learner.act(&observation, false)
             };
             let step = self.env.step(&action)?;
             self.memory.push(&Transition {
-                observation: &observation.floats,
+                observation: &observation,
                 action: &action,
                 reward: step.reward,
-                next_observation: &step.observation.floats,
+                next_observation: &step.observation,
                 terminal: step.terminated,
                 end: step.done(),
                 delays: step.info.delays,
@@ -540,10 +559,14 @@ impl<E: Env> Trainer<E> {
 
     /// The current actor, with its shape, as a policy file.
     fn write_policy(&self, path: &Path) -> Result<(), CheckpointError> {
+        let space = self.env.observation_space();
+        let config = self.learner.config();
         let shape = PolicyShape {
-            observation_dim: self.env.observation_space().float_len(),
+            observation_dim: space.float_len(),
+            images: space.images,
             action_dim: self.env.action_space().dim,
-            hidden: self.learner.config().hidden.clone(),
+            hidden: config.hidden.clone(),
+            cnn: config.cnn.clone(),
         };
         let mut metadata = self.metadata_now();
         metadata.insert(
@@ -576,9 +599,8 @@ pub fn load_policy(path: &Path, device: Device) -> Result<(Policy, TensorFile), 
     let file = TensorFile::read(path)?;
     let shape: PolicyShape = parse_json(&file, POLICY_KEY)?;
     let policy = Policy::new(
-        shape.observation_dim,
+        &shape.architecture(),
         shape.action_dim,
-        &shape.hidden,
         &file.tensors,
         device,
     )
