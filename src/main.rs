@@ -98,7 +98,7 @@ fn main() -> anyhow::Result<()> {
         Command::Check(args) => observe::check(args, &config)?,
         Command::Replay(args) => observe::replay(args, &config)?,
         Command::Capture(args) => observe::capture(args)?,
-        Command::Record(args) => record::run(args)?,
+        Command::Record(args) => record::run(args, &config)?,
         Command::Keys(args) => keys::run(args, &config.keyboard)?,
         Command::Bench(args) => bench::run(args, &config)?,
     }

@@ -75,6 +75,10 @@ pub struct CaptureArgs {
     /// Capture path: auto, xcap or shm.
     #[arg(long, default_value = "auto")]
     method: CaptureMethod,
+    /// Store the telemetry feed's newest frame with every frame (a demonstration for
+    /// `[train] demonstrations`: drive a lap while it records).
+    #[arg(long, value_name = "ADDR")]
+    telemetry: Option<String>,
 }
 
 fn micros(since: Instant) -> f64 {
@@ -295,13 +299,33 @@ pub fn capture(args: CaptureArgs) -> anyhow::Result<()> {
         &args.out,
         &format!("window `{}` via {}", args.window, window.method()),
     )?;
+    let feed = match &args.telemetry {
+        Some(address) => {
+            let client = TelemetryClient::connect(address)?;
+            client.wait_newer(0, Duration::from_secs(10))?;
+            Some(client)
+        }
+        None => None,
+    };
     let stop = stop_on_ctrl_c()?;
     let period = Duration::from_secs_f64(1.0 / args.fps);
     let started = Instant::now();
     let mut next = started;
     while !stop.load(Ordering::Relaxed) && started.elapsed().as_secs_f64() < args.seconds {
         let frame = window.capture()?;
-        writer.push(&frame, None, None)?;
+        let telemetry = match &feed {
+            Some(feed) => {
+                let received = feed.latest().context("the telemetry feed stopped")?;
+                anyhow::ensure!(
+                    received.age() < Duration::from_secs(2),
+                    "the telemetry feed went silent {:.1} s ago: stopped recording",
+                    received.age().as_secs_f64()
+                );
+                Some(received.telemetry.to_array())
+            }
+            None => None,
+        };
+        writer.push(&frame, telemetry, None)?;
         next += period;
         if let Some(rest) = next.checked_duration_since(Instant::now()) {
             std::thread::sleep(rest);

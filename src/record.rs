@@ -6,11 +6,15 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
+use agent::env::sim::SimConfig;
+use agent::learn::demonstration::record_autopilot;
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use reward::{DemoPath, TelemetryClient};
 use tracks::{Autopilot, CarParams, Track, World};
+
+use crate::config::Config;
 
 #[derive(Args, Debug)]
 pub struct RecordArgs {
@@ -32,10 +36,41 @@ pub struct RecordArgs {
     /// Give up when the feed sends nothing for this many seconds.
     #[arg(long, default_value_t = 10.0)]
     silence: f64,
+    /// With --sim: record the autopilot's lap as a demonstration for `[train] demonstrations`
+    /// instead of a path: a sequence folder of frames at the `[sim]` size, each with its
+    /// telemetry and the action chosen from it.
+    #[arg(long, value_name = "DIR")]
+    frames: Option<PathBuf>,
 }
 
-pub fn run(args: RecordArgs) -> anyhow::Result<()> {
+pub fn run(args: RecordArgs, config: &Config) -> anyhow::Result<()> {
     anyhow::ensure!(args.spacing > 0.0, "--spacing must be positive");
+    if let Some(dir) = &args.frames {
+        anyhow::ensure!(
+            args.sim,
+            "--frames records the synthetic world's autopilot: add --sim"
+        );
+        let sim = SimConfig {
+            track: args.track.clone(),
+            ..config.sim.clone()
+        };
+        let summary = record_autopilot(&sim, &config.racing(), config.seed, dir)?;
+        println!(
+            "wrote {}: the autopilot's {} steps on {} ({}, return {:.1}); train with it: \
+             [train] demonstrations = [\"{}\"]",
+            dir.display(),
+            summary.steps,
+            args.track,
+            if summary.finished {
+                "finished"
+            } else {
+                "not finished"
+            },
+            summary.episode_return,
+            dir.display()
+        );
+        return Ok(());
+    }
     let (positions, source, out) = if args.sim {
         let out = args
             .out

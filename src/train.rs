@@ -8,8 +8,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use agent::env::sim::demonstration;
 use agent::env::{DelayedEnv, Env, LiveRacing, Pendulum, RealTimeEnv, SimEnv};
 use agent::learn::checkpoint::write_atomically;
+use agent::learn::demonstration::prefill;
 use agent::learn::{Algorithm, TrainEnv};
 use agent::learn::{
     EpisodeReport, Evaluation, POLICY_FILE, Policy, TrainEvent, Trainer, build_learner, evaluate,
@@ -210,7 +212,11 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     )?;
     let mut trainer = match &args.resume {
         Some(_) => trainer.resume()?,
-        None => trainer,
+        None => {
+            let mut trainer = trainer;
+            prefill_demonstrations(&mut trainer, &config)?;
+            trainer
+        }
     };
     println!(
         "rtrl train: {} on {} (observation: {space}), {} env steps on {device:?}, run folder {}",
@@ -286,6 +292,31 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
         dir.display(),
         dir.display()
     );
+    Ok(())
+}
+
+/// Replays `[train] demonstrations` into the trainer's memory (a resumed run has them in its
+/// checkpoint already).
+fn prefill_demonstrations<E: Env>(trainer: &mut Trainer<E>, config: &Config) -> anyhow::Result<()> {
+    if config.train.demonstrations.is_empty() {
+        return Ok(());
+    }
+    let track = Arc::new(Track::find(&config.sim.track)?);
+    let path = demonstration(&track)?;
+    for dir in &config.train.demonstrations {
+        let summary = prefill(trainer.memory_mut(), dir, &config.racing(), &path)?;
+        println!(
+            "pre-filled the memory with {} steps from {} (return {:.1}, {})",
+            summary.steps,
+            dir.display(),
+            summary.episode_return,
+            if summary.finished {
+                "finished"
+            } else {
+                "not finished"
+            }
+        );
+    }
     Ok(())
 }
 

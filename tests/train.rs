@@ -134,3 +134,77 @@ fn train_writes_a_run_that_resumes_runs_and_plots() {
     assert!(!foreign.status.success());
     assert!(text(&foreign.stderr).contains("config.toml is not a readable rtrl tensor file"));
 }
+
+#[test]
+fn a_recorded_autopilot_lap_prefills_the_memory_of_a_new_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let lap = dir.path().join("lap");
+    let out = rtrl(&["record", "--sim", "--frames", lap.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    let steps: usize = stdout
+        .split("the autopilot's ")
+        .nth(1)
+        .and_then(|rest| rest.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{stdout}"));
+    assert!(stdout.contains("finished"), "{stdout}");
+
+    let config = dir.path().join("demo.toml");
+    let settings = format!(
+        "{SMALL_RUN}demonstrations = [{:?}]\n",
+        lap.to_str().unwrap()
+    )
+    .replace("steps = 1500", "steps = 300")
+    .replace("start_steps = 500", "start_steps = 100");
+    std::fs::write(&config, settings).unwrap();
+    let run = dir.path().join("run");
+    let out = rtrl(&[
+        "--config",
+        config.to_str().unwrap(),
+        "--device",
+        "cpu",
+        "train",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    assert!(
+        stdout.contains(&format!("pre-filled the memory with {steps} steps")),
+        "{stdout}"
+    );
+    // The memory in the final checkpoint holds the lap and every env step after it.
+    let memory =
+        agent::learn::TensorFile::read(&run.join("checkpoint/memory.safetensors")).unwrap();
+    let held = memory.tensors["fill"].int64_value(&[0]) as usize;
+    let env_steps = lines(&run.join("episodes.jsonl"))
+        .iter()
+        .filter(|e| e["evaluation"] == false)
+        .map(|e| e["length"].as_u64().unwrap() as usize)
+        .sum::<usize>();
+    assert_eq!(held, steps + env_steps);
+
+    let pendulum = dir.path().join("pendulum.toml");
+    std::fs::write(
+        &pendulum,
+        format!(
+            "[train]\nenv = \"pendulum\"\ndemonstrations = [{:?}]\n",
+            lap.to_str().unwrap()
+        ),
+    )
+    .unwrap();
+    let out = rtrl(&[
+        "--config",
+        pendulum.to_str().unwrap(),
+        "train",
+        "--steps",
+        "10",
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("demonstrations"),
+        "{}",
+        text(&out.stderr)
+    );
+}

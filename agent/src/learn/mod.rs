@@ -4,6 +4,7 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod dcac;
+pub mod demonstration;
 pub mod learner;
 pub mod memory;
 pub mod model;

@@ -75,6 +75,9 @@ pub struct TrainConfig {
     pub checkpoint_every: usize,
     /// Updates averaged into one line of `updates.jsonl`.
     pub report_every: usize,
+    /// Recorded drives (sequence folders with telemetry, from `rtrl record --sim --frames` or
+    /// `rtrl capture --telemetry`) replayed into the replay memory before a run starts.
+    pub demonstrations: Vec<PathBuf>,
 }
 
 impl TrainConfig {
@@ -90,6 +93,13 @@ impl TrainConfig {
         }
         if self.eval_every == 0 || self.checkpoint_every == 0 {
             return Err("[train] eval_every and checkpoint_every must be positive".into());
+        }
+        if !self.demonstrations.is_empty() && (self.env != TrainEnv::Sim || self.delayed) {
+            return Err(
+                "[train] demonstrations are recorded drives of the racing env: they need \
+                 env = \"sim\" and no delays (a recording does not know its delays)"
+                    .into(),
+            );
         }
         Ok(())
     }
@@ -111,6 +121,7 @@ impl Default for TrainConfig {
             eval_start_heading: 5.0,
             checkpoint_every: 25_000,
             report_every: 1_000,
+            demonstrations: Vec::new(),
         }
     }
 }
@@ -403,6 +414,11 @@ impl<E: Env> Trainer<E> {
 
     pub fn config(&self) -> &TrainConfig {
         &self.config
+    }
+
+    /// The replay memory, to pre-fill (demonstrations) before [`Trainer::run`].
+    pub fn memory_mut(&mut self) -> &mut ReplayMemory {
+        &mut self.memory
     }
 
     pub fn memory(&self) -> &ReplayMemory {
