@@ -227,7 +227,7 @@ fn bench_sim_env(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
 
 /// Times replay-memory sampling, SAC updates (lidar MLP and image CNN) and DCAC updates
 /// (K = 4), sampling included, on memories of random steps with random delays (ω ∈ 0..2,
-/// α ∈ 1..3). The CNN update is timed over a tenth of `--updates` (at least 3).
+/// α ∈ 1..3). The CNN update is timed over a hundredth of `--updates` (at least 3).
 fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
     const ACTION: usize = 3;
     const WINDOW: usize = 4;
@@ -248,7 +248,7 @@ fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
         learn_alpha: false,
         ..LearnerConfig::default()
     };
-    let cnn_updates = (args.updates / 10).max(3);
+    let cnn_updates = (args.updates / 100).max(3);
     for (name, algorithm, space, updates) in [
         ("sac", Algorithm::Sac, lidar, args.updates),
         ("dcac", Algorithm::Dcac, delayed, args.updates),

@@ -46,34 +46,34 @@ impl Adam {
         }
     }
 
-    /// Gradients of `loss` for this optimiser's parameters, then one Adam step.
+    /// Gradients of `loss` for this optimiser's parameters alone, then one Adam step. Only
+    /// these gradients are computed: the actor's loss runs through the critics, and their
+    /// weight gradients, which nothing uses, are never formed.
     pub fn backward_step(&mut self, loss: &Tensor) {
-        for slot in &mut self.slots {
-            slot.parameter.zero_grad();
-        }
-        loss.backward();
-        self.step();
+        let parameters: Vec<&Tensor> = self.slots.iter().map(|slot| &slot.parameter).collect();
+        let gradients = Tensor::run_backward(&[loss], &parameters, false, false);
+        self.step(&gradients);
     }
 
     /// m ← β₁m + (1−β₁)g;  v ← β₂v + (1−β₂)g²;
     /// θ ← θ − lr · (m / (1−β₁ᵗ)) / (√(v / (1−β₂ᵗ)) + ε)   (Algorithm 1)
-    fn step(&mut self) {
+    fn step(&mut self, gradients: &[Tensor]) {
         self.steps += 1;
         let t = self.steps as i32;
         let first_correction = 1.0 - BETA1.powi(t);
         let second_correction_sqrt = (1.0 - BETA2.powi(t)).sqrt();
         let step_size = self.learning_rate / first_correction;
         tch::no_grad(|| {
-            for slot in &mut self.slots {
-                let gradient = slot.parameter.grad();
+            for (slot, gradient) in self.slots.iter_mut().zip(gradients) {
+                // A parameter the loss does not reach keeps its value.
                 if !gradient.defined() {
                     continue;
                 }
-                let _ = slot.first_moment.lerp_(&gradient, 1.0 - BETA1);
+                let _ = slot.first_moment.lerp_(gradient, 1.0 - BETA1);
                 let _ = slot
                     .second_moment
                     .g_mul_scalar_(BETA2)
-                    .addcmul_(&gradient, &(&gradient * (1.0 - BETA2)));
+                    .addcmul_(gradient, &(gradient * (1.0 - BETA2)));
                 let denominator = (slot.second_moment.sqrt() / second_correction_sqrt) + EPSILON;
                 let _ = slot
                     .parameter
