@@ -614,6 +614,18 @@ impl<E: Env> Trainer<E> {
 pub fn load_policy(path: &Path, device: Device) -> Result<(Policy, TensorFile), CheckpointError> {
     let file = TensorFile::read(path)?;
     let shape: PolicyShape = parse_json(&file, POLICY_KEY)?;
+    shape
+        .cnn
+        .validate()
+        .map_err(|reason| file.mismatch(reason))?;
+    if let Some(images) = shape.images
+        && shape.cnn.output_side(images.side).is_none()
+    {
+        return Err(file.mismatch(format!(
+            "its CNN (kernels {:?}) does not fit its {}-pixel images",
+            shape.cnn.kernels, images.side
+        )));
+    }
     let policy = Policy::new(
         &shape.architecture(),
         shape.action_dim,
