@@ -198,9 +198,6 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     )
     .map_err(anyhow::Error::msg)?;
     let metadata = BTreeMap::from([(CONFIG_KEY.to_string(), config.to_toml())]);
-    if args.resume.is_none() {
-        write_atomically(&dir.join(CONFIG_FILE), config.to_toml().as_bytes())?;
-    }
     let trainer = Trainer::new(
         env,
         eval_env,
@@ -213,8 +210,11 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     let mut trainer = match &args.resume {
         Some(_) => trainer.resume()?,
         None => {
+            // The config marks the folder as a run: written once the run can start, so that
+            // a bad demonstration leaves nothing that blocks trying again.
             let mut trainer = trainer;
             prefill_demonstrations(&mut trainer, &config)?;
+            write_atomically(&dir.join(CONFIG_FILE), config.to_toml().as_bytes())?;
             trainer
         }
     };

@@ -207,4 +207,31 @@ fn a_recorded_autopilot_lap_prefills_the_memory_of_a_new_run() {
         "{}",
         text(&out.stderr)
     );
+
+    // A demonstration that is not there is named, and leaves no run behind to block a retry.
+    let missing = dir.path().join("missing.toml");
+    let absent = dir.path().join("no-such-lap");
+    std::fs::write(
+        &missing,
+        format!(
+            "[train]\ndemonstrations = [{:?}]\n",
+            absent.to_str().unwrap()
+        ),
+    )
+    .unwrap();
+    let blocked = dir.path().join("blocked");
+    let out = rtrl(&[
+        "--config",
+        missing.to_str().unwrap(),
+        "train",
+        "--out",
+        blocked.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("no-such-lap"),
+        "{}",
+        text(&out.stderr)
+    );
+    assert!(!blocked.join("config.toml").exists());
 }
