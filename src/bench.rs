@@ -43,8 +43,9 @@ pub struct BenchArgs {
     /// Steps per second of the synthetic env (lidar and images) with the autopilot driving.
     #[arg(long)]
     env: bool,
-    /// Learning: replay-memory sampling, SAC updates (lidar MLP of 83 inputs, 2 × 256, and the
-    /// image CNN), DCAC updates (K = 4); batch 256, on `--device`.
+    /// Learning: replay-memory sampling, inference on one observation, SAC updates (lidar MLP
+    /// of 83 inputs, 2 × 256, and the image CNN), DCAC updates (K = 4); batch 256, on
+    /// `--device`.
     #[arg(long)]
     learn: bool,
     /// Updates timed by --learn.
@@ -225,9 +226,10 @@ fn bench_sim_env(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Times replay-memory sampling, SAC updates (lidar MLP and image CNN) and DCAC updates
-/// (K = 4), sampling included, on memories of random steps with random delays (ω ∈ 0..2,
-/// α ∈ 1..3). The CNN update is timed over a hundredth of `--updates` (at least 3).
+/// Times replay-memory sampling, acting on one observation (the live loop's inference), and
+/// SAC updates (lidar MLP and image CNN) and DCAC updates (K = 4), sampling included, on
+/// memories of random steps with random delays (ω ∈ 0..2, α ∈ 1..3). The CNN update is timed
+/// over a hundredth of `--updates` (at least 3).
 fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
     const ACTION: usize = 3;
     const WINDOW: usize = 4;
@@ -270,6 +272,14 @@ fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
             memory.sample(batch, &mut rng, device);
         }
         let sample_us = started.elapsed().as_secs_f64() * 1e6 / f64::from(samples);
+        // Inference as the real-time loop does it: one observation, the policy's mode.
+        let observation = random_observation(&space, &mut rng);
+        let acts = 200;
+        let started = Instant::now();
+        for _ in 0..acts {
+            learner.act(&observation, true);
+        }
+        let act_us = started.elapsed().as_secs_f64() * 1e6 / f64::from(acts);
         for _ in 0..updates.min(20) {
             learner.update(&memory, &mut rng);
         }
@@ -290,13 +300,14 @@ fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
                        "window": window, "batch": batch, "hidden": hidden,
                        "device": format!("{device:?}"), "updates": updates,
                        "updates_per_second": per_second, "sample_us": sample_us,
+                       "act_us": act_us,
                        "memory_bytes_per_step": memory.memory_bytes() / MEMORY_STEPS})
             );
         } else {
             println!(
                 "{name} update ({space} → {hidden:?}, batch {batch}, window {window}) on \
                  {device:?}: {per_second:.1} updates/s; sampling a batch {sample_us:.0} µs; \
-                 memory {} bytes a step",
+                 acting {act_us:.0} µs; memory {} bytes a step",
                 memory.memory_bytes() / MEMORY_STEPS
             );
         }
@@ -307,33 +318,56 @@ fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
 /// Steps in the memories `rtrl bench --learn` samples from.
 const MEMORY_STEPS: usize = 10_000;
 
+fn random_floats(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
+}
+
+/// A random observation of `space`; its image stack is one random frame repeated, as at a
+/// reset.
+fn random_observation(space: &ObservationSpace, rng: &mut ChaCha8Rng) -> Observation {
+    Observation {
+        floats: random_floats(rng, space.float_len()),
+        images: space.images.map(|shape| {
+            let frame: Vec<u8> = (0..shape.side * shape.side).map(|_| rng.random()).collect();
+            frame.repeat(shape.depth)
+        }),
+    }
+}
+
+/// The observation after `previous`: new floats, the stack moved on by one random frame.
+fn next_observation(
+    space: &ObservationSpace,
+    rng: &mut ChaCha8Rng,
+    previous: &Observation,
+) -> Observation {
+    let fresh = random_observation(space, rng);
+    let images = previous
+        .images
+        .as_ref()
+        .zip(space.images)
+        .map(|(stack, shape)| {
+            let frame_len = shape.side * shape.side;
+            [
+                &stack[frame_len..],
+                &fresh.images.as_ref().expect("a stack")[..frame_len],
+            ]
+            .concat()
+        });
+    Observation {
+        floats: fresh.floats,
+        images,
+    }
+}
+
 /// [`MEMORY_STEPS`] random steps in episodes of 200, with random delays; image stacks move on
 /// by one random frame a step, as an env's do.
 fn random_memory(space: &ObservationSpace, action_dim: usize, seed: u64) -> ReplayMemory {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut memory = ReplayMemory::new(MEMORY_STEPS, InputShape::from(space), action_dim);
-    let floats = |rng: &mut ChaCha8Rng, n: usize| -> Vec<f32> {
-        (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
-    };
-    let frame_len = space.images.map_or(0, |shape| shape.side * shape.side);
-    let stack = |rng: &mut ChaCha8Rng, previous: Option<&Vec<u8>>| {
-        let shape = space.images?;
-        let fresh: Vec<u8> = (0..frame_len).map(|_| rng.random()).collect();
-        Some(match previous {
-            Some(previous) => [&previous[frame_len..], &fresh].concat(),
-            None => fresh.repeat(shape.depth),
-        })
-    };
-    let mut observation = Observation {
-        floats: floats(&mut rng, space.float_len()),
-        images: stack(&mut rng, None),
-    };
+    let mut observation = random_observation(space, &mut rng);
     for k in 0..MEMORY_STEPS {
-        let action = floats(&mut rng, action_dim);
-        let next = Observation {
-            floats: floats(&mut rng, space.float_len()),
-            images: stack(&mut rng, observation.images.as_ref()),
-        };
+        let action = random_floats(&mut rng, action_dim);
+        let next = next_observation(space, &mut rng, &observation);
         let delays = Delays {
             omega: rng.random_range(0..=2),
             alpha: rng.random_range(1..=3),
@@ -350,10 +384,7 @@ fn random_memory(space: &ObservationSpace, action_dim: usize, seed: u64) -> Repl
             delays: Some(delays),
         });
         observation = if end {
-            Observation {
-                floats: floats(&mut rng, space.float_len()),
-                images: stack(&mut rng, None),
-            }
+            random_observation(space, &mut rng)
         } else {
             next
         };
