@@ -7,6 +7,7 @@ use agent::device::DeviceChoice;
 use agent::env::sim::RacingSettings;
 use agent::env::{DelayConfig, LiveConfig, Pipeline, RealTimeConfig, SimConfig};
 use agent::learn::{LearnerConfig, TrainConfig};
+use agent::remote::RemoteConfig;
 use anyhow::Context;
 use capture::{LidarConfig, StackConfig};
 use control::KeyboardConfig;
@@ -46,6 +47,8 @@ pub struct Config {
     /// The training run: budget, random steps first, update ratio, memory, evaluation,
     /// checkpoints, reports.
     pub train: TrainConfig,
+    /// Training across machines: relay address, credentials, limits, batching, broadcasts.
+    pub remote: RemoteConfig,
 }
 
 impl Config {
@@ -61,6 +64,7 @@ impl Config {
         config.real_time.validate()?;
         config.learner.validate().map_err(anyhow::Error::msg)?;
         config.train.validate().map_err(anyhow::Error::msg)?;
+        config.remote.validate().map_err(anyhow::Error::msg)?;
         Ok(config)
     }
 

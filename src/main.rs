@@ -6,6 +6,7 @@ mod keys;
 mod observe;
 mod plot;
 mod record;
+mod remote;
 mod sim;
 mod train;
 
@@ -67,6 +68,12 @@ enum Command {
     Keys(keys::KeysArgs),
     /// Time the real-time loop (--loop) and the synthetic env (--env).
     Bench(bench::BenchArgs),
+    /// The relay of remote training: workers and the trainer both connect to it (TLS, token).
+    Serve(remote::ServeArgs),
+    /// Learn from the samples of remote workers and broadcast the policy to them.
+    Trainer(remote::TrainerArgs),
+    /// Drive an env (synthetic or live) for a remote trainer: samples out, weights in.
+    Worker(remote::WorkerArgs),
 }
 
 /// Full-batch Adam steps of the libtorch learning check.
@@ -101,6 +108,9 @@ fn main() -> anyhow::Result<()> {
         Command::Record(args) => record::run(args, &config)?,
         Command::Keys(args) => keys::run(args, &config.keyboard)?,
         Command::Bench(args) => bench::run(args, &config)?,
+        Command::Serve(args) => remote::serve(args, &config)?,
+        Command::Trainer(args) => remote::trainer(args, &config)?,
+        Command::Worker(args) => remote::worker(args, &config)?,
     }
     Ok(())
 }

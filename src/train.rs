@@ -26,12 +26,12 @@ use tracks::{Autopilot, CarParams, Track, World};
 use crate::config::Config;
 
 /// Metadata key of the training config in checkpoint and policy files.
-const CONFIG_KEY: &str = "rtrl.config";
+pub const CONFIG_KEY: &str = "rtrl.config";
 pub const EPISODES_FILE: &str = "episodes.jsonl";
 pub const UPDATES_FILE: &str = "updates.jsonl";
 pub const BEST_LAP_FILE: &str = "best_lap.json";
 pub const SUMMARY_FILE: &str = "summary.json";
-const CONFIG_FILE: &str = "config.toml";
+pub const CONFIG_FILE: &str = "config.toml";
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -231,11 +231,7 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     ctrlc::set_handler(move || handler_stop.store(true, Ordering::Relaxed))
         .context("installing the Ctrl-C handler")?;
     let mut log = RunLog::open(&dir)?;
-    let bar = ProgressBar::new(config.train.steps as u64).with_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")
-            .expect("a valid template")
-            .progress_chars("=> "),
-    );
+    let bar = progress_bar(config.train.steps as u64);
     bar.set_position(trainer.counters().env_steps);
     let mut failure = None;
     trainer.run(&stop, |event| {
@@ -295,6 +291,15 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The bar of a training run: elapsed time, steps, and the run's line.
+pub fn progress_bar(steps: u64) -> ProgressBar {
+    ProgressBar::new(steps).with_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    )
+}
+
 /// Replays `[train] demonstrations` into the trainer's memory (a resumed run has them in its
 /// checkpoint already).
 fn prefill_demonstrations<E: Env>(trainer: &mut Trainer<E>, config: &Config) -> anyhow::Result<()> {
@@ -321,7 +326,7 @@ fn prefill_demonstrations<E: Env>(trainer: &mut Trainer<E>, config: &Config) -> 
 }
 
 /// The env of the config: SimEnv (lidar or images) or the pendulum, delayed or not.
-fn make_env(config: &Config, seed: u64) -> anyhow::Result<Box<dyn Env>> {
+pub fn make_env(config: &Config, seed: u64) -> anyhow::Result<Box<dyn Env>> {
     let env: Box<dyn Env> = match config.train.env {
         TrainEnv::Sim => Box::new(SimEnv::new(&config.sim, &config.racing(), seed)?),
         TrainEnv::Pendulum => Box::new(Pendulum::new(PENDULUM_STEPS, seed)),
@@ -396,7 +401,7 @@ fn run_folder(out: Option<&Path>, config: &Config) -> anyhow::Result<PathBuf> {
 }
 
 /// The run's report files and what the progress bar shows.
-struct RunLog {
+pub struct RunLog {
     dir: PathBuf,
     episodes: BufWriter<File>,
     updates: BufWriter<File>,
@@ -404,6 +409,8 @@ struct RunLog {
     best_lap: Option<f64>,
     last_return: f64,
     updates_per_second: f64,
+    /// The newest weights broadcast (remote trainer).
+    weights_version: Option<u64>,
 }
 
 fn append(path: &Path) -> anyhow::Result<BufWriter<File>> {
@@ -416,7 +423,7 @@ fn append(path: &Path) -> anyhow::Result<BufWriter<File>> {
 }
 
 impl RunLog {
-    fn open(dir: &Path) -> anyhow::Result<Self> {
+    pub fn open(dir: &Path) -> anyhow::Result<Self> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let best_lap = std::fs::read(dir.join(BEST_LAP_FILE))
             .ok()
@@ -437,10 +444,11 @@ impl RunLog {
             best_lap,
             last_return: 0.0,
             updates_per_second: 0.0,
+            weights_version: None,
         })
     }
 
-    fn record(&mut self, event: &TrainEvent<'_>, bar: &ProgressBar) -> anyhow::Result<()> {
+    pub fn record(&mut self, event: &TrainEvent<'_>, bar: &ProgressBar) -> anyhow::Result<()> {
         match event {
             TrainEvent::Episode(report) => {
                 writeln!(self.episodes, "{}", serde_json::to_string(report)?)?;
@@ -501,14 +509,22 @@ impl RunLog {
                 });
             }
         }
+        let weights = self
+            .weights_version
+            .map_or(String::new(), |v| format!("  weights v{v}"));
         bar.set_message(format!(
-            "return {:.1}  best eval lap {}  {:.0} updates/s",
+            "return {:.1}  best eval lap {}  {:.0} updates/s{weights}",
             self.last_return,
             self.best_lap
                 .map_or("-".into(), |lap| format!("{lap:.2} s")),
             self.updates_per_second
         ));
         Ok(())
+    }
+
+    /// The remote trainer broadcast `version`.
+    pub fn published(&mut self, version: u64) {
+        self.weights_version = Some(version);
     }
 
     /// Keeps the fastest finished evaluation lap's line for `rtrl plot`.

@@ -7,4 +7,5 @@
 pub mod device;
 pub mod env;
 pub mod learn;
+pub mod remote;
 pub mod torch_check;

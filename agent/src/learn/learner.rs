@@ -371,4 +371,9 @@ impl Policy {
     pub fn act(&self, observation: &Observation) -> Vec<f32> {
         self.actor.act(observation, true, self.device)
     }
+
+    /// tanh(u), u ~ N(μ(x), σ(x)): an action drawn from the policy (a worker exploring).
+    pub fn sample(&self, observation: &Observation) -> Vec<f32> {
+        self.actor.act(observation, false, self.device)
+    }
 }

@@ -18,8 +18,8 @@ pub use memory::{Batch, ReplayMemory, Transition, Windows};
 pub use model::{CnnShape, InputShape, Observations};
 pub use sac::Sac;
 pub use train::{
-    Counters, EpisodeReport, Evaluation, POLICY_FILE, PolicyShape, Score, TrainConfig, TrainEnv,
-    TrainError, TrainEvent, Trainer, UpdateStats, evaluate, load_policy,
+    Counters, EpisodeReport, Evaluation, Learning, POLICY_FILE, PolicyShape, Score, TrainConfig,
+    TrainEnv, TrainError, TrainEvent, Trainer, UpdateReports, UpdateStats, evaluate, load_policy,
 };
 
 use crate::env::ObservationSpace;

@@ -21,7 +21,7 @@ use super::checkpoint::{self, CheckpointError, TensorFile};
 use super::learner::{Learner, LearnerConfig, Policy, UpdateReport};
 use super::memory::{ReplayMemory, Transition};
 use super::model::{Architecture, CnnShape, InputShape};
-use crate::env::{Env, EnvError, ImageShape, Observation};
+use crate::env::{Env, EnvError, ImageShape, Observation, ObservationSpace};
 
 /// The env `rtrl train` learns in.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
@@ -142,6 +142,9 @@ pub struct EpisodeReport {
     pub evaluation: bool,
     /// Seconds of training (all sessions of a resumed run) when the episode ended.
     pub wall_seconds: f64,
+    /// The remote worker that drove it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub worker: Option<String>,
 }
 
 /// An episode driven by a fixed policy, with the positions it went through (racing envs).
@@ -289,7 +292,7 @@ pub struct PolicyShape {
 }
 
 impl PolicyShape {
-    fn architecture(&self) -> Architecture {
+    pub fn architecture(&self) -> Architecture {
         Architecture {
             input: InputShape {
                 floats: self.observation_dim,
@@ -317,63 +320,62 @@ fn episode_seed(seed: u64, episode: u64) -> u64 {
     (z ^ (z >> 31)) & (EVAL_SEED - 1)
 }
 
-pub struct Trainer<E: Env> {
-    env: E,
-    eval_env: E,
+/// What every way of training shares, whatever feeds it: the learner, its replay memory, the
+/// counters and schedule, and the run folder's checkpoint and policy files. [`Trainer`] feeds
+/// it from an env in this process; the remote trainer from workers' samples.
+pub struct Learning {
     learner: Box<dyn Learner>,
     memory: ReplayMemory,
     config: TrainConfig,
-    seed: u64,
     counters: Counters,
+    shape: PolicyShape,
     /// The run folder: checkpoints, the policy and the reports go here.
     dir: PathBuf,
     /// Written into every checkpoint and policy file (the caller's config, for instance).
     metadata: BTreeMap<String, String>,
 }
 
-impl<E: Env> Trainer<E> {
+impl Learning {
+    /// A new run in `dir` for observations of `space` and actions of `action_dim`.
     pub fn new(
-        env: E,
-        eval_env: E,
         learner: Box<dyn Learner>,
+        space: &ObservationSpace,
+        action_dim: usize,
         config: TrainConfig,
-        seed: u64,
         dir: &Path,
         metadata: BTreeMap<String, String>,
-    ) -> Result<Self, TrainError> {
-        let space = env.observation_space();
-        let memory = ReplayMemory::new(
-            config.memory_size,
-            InputShape::from(&space),
-            env.action_space().dim,
-        );
+    ) -> Self {
+        let memory = ReplayMemory::new(config.memory_size, InputShape::from(space), action_dim);
         let counters = Counters {
             next_eval: config.eval_every as u64,
             next_checkpoint: config.checkpoint_every as u64,
             ..Counters::default()
         };
-        Ok(Self {
-            env,
-            eval_env,
+        let shape = PolicyShape {
+            observation_dim: space.float_len(),
+            images: space.images,
+            action_dim,
+            hidden: learner.config().hidden.clone(),
+            cnn: learner.config().cnn.clone(),
+        };
+        Self {
             learner,
             memory,
             config,
-            seed,
             counters,
+            shape,
             dir: dir.into(),
             metadata,
-        })
+        }
     }
 
-    /// Loads the run saved in this trainer's folder (its learner, memory and counters) to
-    /// continue it; the learner must have the saved run's shapes. The budget and schedule stay
-    /// this trainer's config.
-    pub fn resume(self) -> Result<Self, TrainError> {
-        let mut trainer = self;
-        let dir = trainer.dir.clone();
-        let file = TensorFile::read(&dir.join(LEARNER_FILE))?;
+    /// Loads the run saved in this folder (its learner, memory and counters) to continue it;
+    /// the learner must have the saved run's shapes. The budget and schedule stay this
+    /// config's.
+    pub fn resume(&mut self) -> Result<(), TrainError> {
+        let file = TensorFile::read(&self.dir.join(LEARNER_FILE))?;
         let saved: LearnerConfig = parse_json(&file, LEARNER_KEY)?;
-        let ours = trainer.learner.config();
+        let ours = self.learner.config();
         if (saved.algorithm, &saved.hidden) != (ours.algorithm, &ours.hidden) {
             return Err(file
                 .mismatch(format!(
@@ -382,26 +384,24 @@ impl<E: Env> Trainer<E> {
                 ))
                 .into());
         }
-        trainer.counters = parse_json(&file, COUNTERS_KEY)?;
-        trainer
-            .learner
+        self.counters = parse_json(&file, COUNTERS_KEY)?;
+        self.learner
             .load_state(&file.tensors)
             .map_err(|reason| file.mismatch(reason))?;
-        let memory = TensorFile::read(&dir.join(MEMORY_FILE))?;
-        trainer
-            .memory
+        let memory = TensorFile::read(&self.dir.join(MEMORY_FILE))?;
+        self.memory
             .load_state(&memory.tensors)
             .map_err(|reason| memory.mismatch(reason))?;
         let memory_counters: Counters = parse_json(&memory, COUNTERS_KEY)?;
-        if memory_counters != trainer.counters {
+        if memory_counters != self.counters {
             return Err(memory
                 .mismatch(format!(
                     "saved at env step {}, the learner at {}: the checkpoint is from two runs",
-                    memory_counters.env_steps, trainer.counters.env_steps
+                    memory_counters.env_steps, self.counters.env_steps
                 ))
                 .into());
         }
-        Ok(trainer)
+        Ok(())
     }
 
     pub fn learner(&self) -> &dyn Learner {
@@ -412,158 +412,52 @@ impl<E: Env> Trainer<E> {
         &self.counters
     }
 
-    pub fn config(&self) -> &TrainConfig {
-        &self.config
+    pub fn counters_mut(&mut self) -> &mut Counters {
+        &mut self.counters
     }
 
-    /// The replay memory, to pre-fill (demonstrations) before [`Trainer::run`].
-    pub fn memory_mut(&mut self) -> &mut ReplayMemory {
-        &mut self.memory
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
     }
 
     pub fn memory(&self) -> &ReplayMemory {
         &self.memory
     }
 
-    /// Trains until the budget is reached or `stop` is raised; checkpoints on the way and at
-    /// the end. `on_event` hears about episodes, evaluations, update reports and checkpoints.
-    pub fn run(
-        &mut self,
-        stop: &AtomicBool,
-        mut on_event: impl FnMut(TrainEvent<'_>),
-    ) -> Result<(), TrainError> {
-        let session = Instant::now();
-        let wall_before = self.counters.wall_seconds;
-        let mut last_report = (
-            Instant::now(),
-            self.counters.updates,
-            self.counters.env_steps,
-        );
-        let mut pending = Vec::new();
-        let report_every = self.config.report_every.max(1);
-        while self.counters.env_steps < self.config.steps as u64 && !stop.load(Ordering::Relaxed) {
-            let report = self.train_episode(
-                stop,
-                |sac_report, counters| {
-                    pending.push(sac_report);
-                    if pending.len() >= report_every {
-                        let stats = summarize(&pending, counters, &mut last_report);
-                        pending.clear();
-                        on_event(TrainEvent::Updates(&stats));
-                    }
-                },
-                session,
-                wall_before,
-            )?;
-            on_event(TrainEvent::Episode(&report));
-            if self.counters.env_steps >= self.counters.next_eval {
-                self.counters.next_eval += self.config.eval_every as u64;
-                let evaluations = self.evaluate(self.config.eval_episodes)?;
-                on_event(TrainEvent::Evaluation(&evaluations));
-                let score = Score::of(&evaluations, self.counters.env_steps);
-                if self.counters.best.is_none_or(|best| score.beats(&best)) {
-                    self.counters.best = Some(score);
-                    self.write_policy(&self.dir.join(POLICY_FILE))?;
-                    on_event(TrainEvent::BestPolicy(&score));
-                }
-            }
-            if self.counters.env_steps >= self.counters.next_checkpoint {
-                self.counters.next_checkpoint += self.config.checkpoint_every as u64;
-                self.save()?;
-                on_event(TrainEvent::Checkpoint(&self.dir));
-            }
-        }
-        self.save()?;
-        if self.counters.best.is_none() {
-            self.write_policy(&self.dir.join(POLICY_FILE))?;
-        }
-        on_event(TrainEvent::Checkpoint(&self.dir));
-        Ok(())
+    pub fn memory_mut(&mut self) -> &mut ReplayMemory {
+        &mut self.memory
     }
 
-    /// One training episode from a seeded reset; `on_update` hears about every update.
-    fn train_episode(
+    /// What the policy files of this run hold.
+    pub fn policy_shape(&self) -> &PolicyShape {
+        &self.shape
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Counts `steps` new env steps; once past `start_steps` with enough in memory, they owe
+    /// `updates_per_step` updates each, which are made, each reported to `on_update`.
+    pub fn learn_from(
         &mut self,
-        stop: &AtomicBool,
+        steps: u64,
+        rng: &mut ChaCha8Rng,
         mut on_update: impl FnMut(UpdateReport, &Counters),
-        session: Instant,
-        wall_before: f64,
-    ) -> Result<EpisodeReport, EnvError> {
-        let episode = self.counters.episodes;
-        self.counters.episodes += 1;
-        let seed = episode_seed(self.seed, episode);
-        tch::manual_seed(seed as i64);
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let action_dim = self.env.action_space().dim;
-        let (mut observation, _) = self.env.reset(Some(seed))?;
-        let mut report = EpisodeReport {
-            episode,
-            ..EpisodeReport::default()
-        };
-        loop {
-            let exploring = self.counters.env_steps < self.config.start_steps as u64;
-            let action: Vec<f32> = if exploring {
-                (0..action_dim)
-                    .map(|_| rng.random_range(-1.0..=1.0))
-                    .collect()
-            } else {
-                self.learner.act(&observation, false)
-            };
-            let step = self.env.step(&action)?;
-            self.memory.push(&Transition {
-                observation: &observation,
-                action: &action,
-                reward: step.reward,
-                next_observation: &step.observation,
-                terminal: step.terminated,
-                end: step.done(),
-                delays: step.info.delays,
-            });
-            self.counters.env_steps += 1;
-            report.episode_return += step.reward;
-            report.length += 1;
-            report.lap_time = step.info.lap_time;
-            report.finished = step.info.end == Some(reward::EpisodeEnd::Finished);
-            if !exploring && self.memory.len() >= self.learner.min_memory() {
-                self.counters.owed_updates += self.config.updates_per_step;
-                while self.counters.owed_updates >= 1.0 {
-                    let update = self.learner.update(&self.memory, &mut rng);
-                    self.counters.updates += 1;
-                    self.counters.owed_updates -= 1.0;
-                    self.counters.wall_seconds = wall_before + session.elapsed().as_secs_f64();
-                    on_update(update, &self.counters);
-                }
-            }
-            if step.done() || stop.load(Ordering::Relaxed) {
-                break;
-            }
-            observation = step.observation;
+    ) {
+        self.counters.env_steps += steps;
+        if self.counters.env_steps <= self.config.start_steps as u64
+            || self.memory.len() < self.learner.min_memory()
+        {
+            return;
         }
-        self.counters.wall_seconds = wall_before + session.elapsed().as_secs_f64();
-        report.env_steps = self.counters.env_steps;
-        report.updates = self.counters.updates;
-        report.wall_seconds = self.counters.wall_seconds;
-        Ok(report)
-    }
-
-    /// `episodes` deterministic episodes on the evaluation env, seeded apart from training.
-    pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<Evaluation>, EnvError> {
-        (0..episodes as u64)
-            .map(|k| {
-                let learner = &self.learner;
-                let mut evaluation = evaluate(
-                    &mut self.eval_env,
-                    |observation| learner.act(observation, true),
-                    Some(EVAL_SEED + k),
-                )?;
-                let report = &mut evaluation.report;
-                report.episode = k;
-                report.env_steps = self.counters.env_steps;
-                report.updates = self.counters.updates;
-                report.wall_seconds = self.counters.wall_seconds;
-                Ok(evaluation)
-            })
-            .collect()
+        self.counters.owed_updates += self.config.updates_per_step * steps as f64;
+        while self.counters.owed_updates >= 1.0 {
+            let update = self.learner.update(&self.memory, rng);
+            self.counters.updates += 1;
+            self.counters.owed_updates -= 1.0;
+            on_update(update, &self.counters);
+        }
     }
 
     fn metadata_now(&self) -> BTreeMap<String, String> {
@@ -574,20 +468,11 @@ impl<E: Env> Trainer<E> {
     }
 
     /// The current actor, with its shape, as a policy file.
-    fn write_policy(&self, path: &Path) -> Result<(), CheckpointError> {
-        let space = self.env.observation_space();
-        let config = self.learner.config();
-        let shape = PolicyShape {
-            observation_dim: space.float_len(),
-            images: space.images,
-            action_dim: self.env.action_space().dim,
-            hidden: config.hidden.clone(),
-            cnn: config.cnn.clone(),
-        };
+    pub fn write_policy(&self, path: &Path) -> Result<(), CheckpointError> {
         let mut metadata = self.metadata_now();
         metadata.insert(
             POLICY_KEY.into(),
-            serde_json::to_string(&shape).expect("plain data"),
+            serde_json::to_string(&self.shape).expect("plain data"),
         );
         checkpoint::write(path, &self.learner.policy_state(), metadata)
     }
@@ -607,6 +492,200 @@ impl<E: Env> Trainer<E> {
             learner_metadata,
         )?;
         checkpoint::write(&self.dir.join(MEMORY_FILE), &self.memory.state(), metadata)
+    }
+}
+
+/// Training in one process: a [`Learning`] fed by an env, evaluated on a second one.
+pub struct Trainer<E: Env> {
+    env: E,
+    eval_env: E,
+    learning: Learning,
+    seed: u64,
+}
+
+impl<E: Env> Trainer<E> {
+    pub fn new(
+        env: E,
+        eval_env: E,
+        learner: Box<dyn Learner>,
+        config: TrainConfig,
+        seed: u64,
+        dir: &Path,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<Self, TrainError> {
+        let space = env.observation_space();
+        let action_dim = env.action_space().dim;
+        Ok(Self {
+            learning: Learning::new(learner, &space, action_dim, config, dir, metadata),
+            env,
+            eval_env,
+            seed,
+        })
+    }
+
+    /// Loads the run saved in this trainer's folder to continue it ([`Learning::resume`]).
+    pub fn resume(mut self) -> Result<Self, TrainError> {
+        self.learning.resume()?;
+        Ok(self)
+    }
+
+    pub fn learner(&self) -> &dyn Learner {
+        self.learning.learner()
+    }
+
+    pub fn counters(&self) -> &Counters {
+        self.learning.counters()
+    }
+
+    pub fn config(&self) -> &TrainConfig {
+        self.learning.config()
+    }
+
+    /// The replay memory, to pre-fill (demonstrations) before [`Trainer::run`].
+    pub fn memory_mut(&mut self) -> &mut ReplayMemory {
+        self.learning.memory_mut()
+    }
+
+    pub fn memory(&self) -> &ReplayMemory {
+        self.learning.memory()
+    }
+
+    pub fn save(&self) -> Result<(), CheckpointError> {
+        self.learning.save()
+    }
+
+    /// Trains until the budget is reached or `stop` is raised; checkpoints on the way and at
+    /// the end. `on_event` hears about episodes, evaluations, update reports and checkpoints.
+    pub fn run(
+        &mut self,
+        stop: &AtomicBool,
+        mut on_event: impl FnMut(TrainEvent<'_>),
+    ) -> Result<(), TrainError> {
+        let session = Instant::now();
+        let wall_before = self.counters().wall_seconds;
+        let mut reports = UpdateReports::new(self.counters(), self.config().report_every);
+        while self.counters().env_steps < self.config().steps as u64
+            && !stop.load(Ordering::Relaxed)
+        {
+            let report = self.train_episode(
+                stop,
+                |update, counters| {
+                    if let Some(stats) = reports.add(update, counters) {
+                        on_event(TrainEvent::Updates(&stats));
+                    }
+                },
+                session,
+                wall_before,
+            )?;
+            on_event(TrainEvent::Episode(&report));
+            let (counters, config) = (&mut self.learning.counters, &self.learning.config);
+            if counters.env_steps >= counters.next_eval {
+                counters.next_eval += config.eval_every as u64;
+                let evaluations = self.evaluate(self.config().eval_episodes)?;
+                on_event(TrainEvent::Evaluation(&evaluations));
+                let score = Score::of(&evaluations, self.counters().env_steps);
+                if self.counters().best.is_none_or(|best| score.beats(&best)) {
+                    self.learning.counters.best = Some(score);
+                    self.learning
+                        .write_policy(&self.learning.dir.join(POLICY_FILE))?;
+                    on_event(TrainEvent::BestPolicy(&score));
+                }
+            }
+            let (counters, config) = (&mut self.learning.counters, &self.learning.config);
+            if counters.env_steps >= counters.next_checkpoint {
+                counters.next_checkpoint += config.checkpoint_every as u64;
+                self.save()?;
+                on_event(TrainEvent::Checkpoint(&self.learning.dir));
+            }
+        }
+        self.save()?;
+        if self.counters().best.is_none() {
+            self.learning
+                .write_policy(&self.learning.dir.join(POLICY_FILE))?;
+        }
+        on_event(TrainEvent::Checkpoint(&self.learning.dir));
+        Ok(())
+    }
+
+    /// One training episode from a seeded reset; `on_update` hears about every update.
+    fn train_episode(
+        &mut self,
+        stop: &AtomicBool,
+        mut on_update: impl FnMut(UpdateReport, &Counters),
+        session: Instant,
+        wall_before: f64,
+    ) -> Result<EpisodeReport, EnvError> {
+        let learning = &mut self.learning;
+        let episode = learning.counters.episodes;
+        learning.counters.episodes += 1;
+        let seed = episode_seed(self.seed, episode);
+        tch::manual_seed(seed as i64);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let action_dim = self.env.action_space().dim;
+        let (mut observation, _) = self.env.reset(Some(seed))?;
+        let mut report = EpisodeReport {
+            episode,
+            ..EpisodeReport::default()
+        };
+        loop {
+            let exploring = learning.counters.env_steps < learning.config.start_steps as u64;
+            let action: Vec<f32> = if exploring {
+                (0..action_dim)
+                    .map(|_| rng.random_range(-1.0..=1.0))
+                    .collect()
+            } else {
+                learning.learner.act(&observation, false)
+            };
+            let step = self.env.step(&action)?;
+            learning.memory.push(&Transition {
+                observation: &observation,
+                action: &action,
+                reward: step.reward,
+                next_observation: &step.observation,
+                terminal: step.terminated,
+                end: step.done(),
+                delays: step.info.delays,
+            });
+            report.episode_return += step.reward;
+            report.length += 1;
+            report.lap_time = step.info.lap_time;
+            report.finished = step.info.end == Some(reward::EpisodeEnd::Finished);
+            learning.learn_from(1, &mut rng, |update, counters| {
+                let mut counters = counters.clone();
+                counters.wall_seconds = wall_before + session.elapsed().as_secs_f64();
+                on_update(update, &counters)
+            });
+            if step.done() || stop.load(Ordering::Relaxed) {
+                break;
+            }
+            observation = step.observation;
+        }
+        learning.counters.wall_seconds = wall_before + session.elapsed().as_secs_f64();
+        report.env_steps = learning.counters.env_steps;
+        report.updates = learning.counters.updates;
+        report.wall_seconds = learning.counters.wall_seconds;
+        Ok(report)
+    }
+
+    /// `episodes` deterministic episodes on the evaluation env, seeded apart from training.
+    pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<Evaluation>, EnvError> {
+        (0..episodes as u64)
+            .map(|k| {
+                let learner = &self.learning.learner;
+                let mut evaluation = evaluate(
+                    &mut self.eval_env,
+                    |observation| learner.act(observation, true),
+                    Some(EVAL_SEED + k),
+                )?;
+                let report = &mut evaluation.report;
+                let counters = &self.learning.counters;
+                report.episode = k;
+                report.env_steps = counters.env_steps;
+                report.updates = counters.updates;
+                report.wall_seconds = counters.wall_seconds;
+                Ok(evaluation)
+            })
+            .collect()
     }
 }
 
@@ -645,25 +724,44 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(
         .map_err(|e| file.mismatch(format!("its `{key}` entry does not parse: {e}")))
 }
 
-fn summarize(
-    reports: &[UpdateReport],
-    counters: &Counters,
-    last: &mut (Instant, u64, u64),
-) -> UpdateStats {
-    let n = reports.len().max(1) as f64;
-    let mean = |f: fn(&UpdateReport) -> f64| reports.iter().map(f).sum::<f64>() / n;
-    let seconds = last.0.elapsed().as_secs_f64().max(1e-9);
-    let stats = UpdateStats {
-        updates: counters.updates,
-        env_steps: counters.env_steps,
-        critic_loss: mean(|r| r.critic_loss),
-        actor_loss: mean(|r| r.actor_loss),
-        alpha: mean(|r| r.alpha),
-        entropy: mean(|r| r.entropy),
-        updates_per_second: (counters.updates - last.1) as f64 / seconds,
-        env_steps_per_second: (counters.env_steps - last.2) as f64 / seconds,
-        wall_seconds: counters.wall_seconds,
-    };
-    *last = (Instant::now(), counters.updates, counters.env_steps);
-    stats
+/// Update reports averaged `every` at a time, with the rates since the last mean.
+pub struct UpdateReports {
+    pending: Vec<UpdateReport>,
+    every: usize,
+    since: (Instant, u64, u64),
+}
+
+impl UpdateReports {
+    pub fn new(counters: &Counters, every: usize) -> Self {
+        Self {
+            pending: Vec::new(),
+            every: every.max(1),
+            since: (Instant::now(), counters.updates, counters.env_steps),
+        }
+    }
+
+    /// Adds one update's report; every `every` reports, their mean.
+    pub fn add(&mut self, report: UpdateReport, counters: &Counters) -> Option<UpdateStats> {
+        self.pending.push(report);
+        if self.pending.len() < self.every {
+            return None;
+        }
+        let reports = std::mem::take(&mut self.pending);
+        let n = reports.len() as f64;
+        let mean = |f: fn(&UpdateReport) -> f64| reports.iter().map(f).sum::<f64>() / n;
+        let seconds = self.since.0.elapsed().as_secs_f64().max(1e-9);
+        let stats = UpdateStats {
+            updates: counters.updates,
+            env_steps: counters.env_steps,
+            critic_loss: mean(|r| r.critic_loss),
+            actor_loss: mean(|r| r.actor_loss),
+            alpha: mean(|r| r.alpha),
+            entropy: mean(|r| r.entropy),
+            updates_per_second: (counters.updates - self.since.1) as f64 / seconds,
+            env_steps_per_second: (counters.env_steps - self.since.2) as f64 / seconds,
+            wall_seconds: counters.wall_seconds,
+        };
+        self.since = (Instant::now(), counters.updates, counters.env_steps);
+        Some(stats)
+    }
 }

@@ -1,0 +1,401 @@
+//! `rtrl serve`, `rtrl trainer` and `rtrl worker`: training split across machines
+//! (DESIGN.md §8). Wiring only: the relay, the trainer and the worker live in `agent::remote`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use agent::env::{Env, LiveRacing, RealTimeEnv};
+use agent::learn::checkpoint::write_atomically;
+use agent::learn::{Learning, build_learner};
+use agent::remote::trainer::{TrainerEvent, TrainerSettings};
+use agent::remote::{
+    Credentials, Relay, RemoteConfig, RemoteTrainer, WorkerEvent, WorkerSettings,
+    generate_certificate, worker,
+};
+use anyhow::Context;
+use clap::Args;
+
+use crate::config::Config;
+use crate::train::{CONFIG_FILE, CONFIG_KEY, RunLog, make_env, progress_bar};
+
+/// Where the relay is and how to trust it: flags over `[remote]`.
+#[derive(Args, Debug, Clone)]
+pub struct ConnectionArgs {
+    /// The token file (overrides `[remote] token_file`; `RTRL_TOKEN` wins over both).
+    #[arg(long, value_name = "FILE")]
+    token_file: Option<PathBuf>,
+    /// The relay's certificate, PEM (overrides `[remote] cert`).
+    #[arg(long, value_name = "FILE")]
+    cert: Option<PathBuf>,
+    /// Plain text instead of TLS: loopback only.
+    #[arg(long)]
+    insecure: bool,
+}
+
+impl ConnectionArgs {
+    fn apply(&self, remote: &mut RemoteConfig) {
+        if let Some(token) = &self.token_file {
+            remote.token_file = Some(token.clone());
+        }
+        if let Some(cert) = &self.cert {
+            remote.cert = Some(cert.clone());
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct ServeArgs {
+    /// Address to listen on (overrides `[remote] listen`).
+    #[arg(long)]
+    listen: Option<String>,
+    /// The relay's private key, PEM (overrides `[remote] key`).
+    #[arg(long, value_name = "FILE")]
+    key: Option<PathBuf>,
+    /// Write a self-signed certificate, its key and a token into DIR, then exit.
+    #[arg(long, value_name = "DIR")]
+    gen_cert: Option<PathBuf>,
+    /// With --gen-cert: a host name or address the certificate is valid for (besides
+    /// localhost and 127.0.0.1); repeat for several.
+    #[arg(long = "host", value_name = "NAME")]
+    hosts: Vec<String>,
+    #[command(flatten)]
+    connection: ConnectionArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct TrainerArgs {
+    /// The relay, host:port (overrides `[remote] relay`).
+    #[arg(long)]
+    relay: Option<String>,
+    /// Run folder [default: runs/remote-ALGORITHM-seedSEED, numbered when taken].
+    #[arg(long, conflicts_with = "resume")]
+    out: Option<PathBuf>,
+    /// Continue the run in DIR from its last checkpoint, with its config.
+    #[arg(long, value_name = "DIR")]
+    resume: Option<PathBuf>,
+    /// Overrides `[train] steps`: samples to learn from.
+    #[arg(long)]
+    steps: Option<usize>,
+    #[command(flatten)]
+    connection: ConnectionArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct WorkerArgs {
+    /// The relay, host:port (overrides `[remote] relay`).
+    #[arg(long)]
+    relay: Option<String>,
+    /// This worker's name in the trainer's reports [default: HOST-PID].
+    #[arg(long)]
+    name: Option<String>,
+    /// Drive the live game (this machine's `[live]` config) instead of the synthetic env.
+    #[arg(long)]
+    live: bool,
+    /// At most this many steps per second (the synthetic env runs as fast as it can).
+    #[arg(long, value_name = "HZ")]
+    max_rate: Option<f64>,
+    /// Stop after this many episodes.
+    #[arg(long)]
+    episodes: Option<u64>,
+    /// Decode every batch again and compare it with its transitions before sending.
+    #[arg(long)]
+    verify_samples: bool,
+    #[command(flatten)]
+    connection: ConnectionArgs,
+}
+
+/// Raised by Ctrl-C (and SIGTERM through ctrlc's `termination` feature, when enabled).
+fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let handler = stop.clone();
+    ctrlc::set_handler(move || handler.store(true, Ordering::Relaxed))
+        .context("installing the Ctrl-C handler")?;
+    Ok(stop)
+}
+
+pub fn serve(args: ServeArgs, config: &Config) -> anyhow::Result<()> {
+    if let Some(dir) = &args.gen_cert {
+        return write_certificate(dir, &args.hosts);
+    }
+    let mut remote = config.remote.clone();
+    args.connection.apply(&mut remote);
+    if let Some(key) = &args.key {
+        remote.key = Some(key.clone());
+    }
+    let listen = args.listen.unwrap_or_else(|| remote.listen.clone());
+    let credentials = Credentials::load(&remote, args.connection.insecure, true)?;
+    let runtime = tokio::runtime::Runtime::new().context("starting the relay's runtime")?;
+    let stop = stop_flag()?;
+    runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(&listen)
+            .await
+            .with_context(|| format!("cannot listen on {listen}"))?;
+        let address = listener.local_addr()?;
+        let relay = Relay::new(&remote);
+        println!(
+            "rtrl serve: relay on {address} ({}), messages up to {} MiB, queue {} MiB",
+            if args.connection.insecure {
+                "plain text, loopback"
+            } else {
+                "TLS"
+            },
+            remote.max_message_bytes >> 20,
+            remote.relay_queue_bytes >> 20
+        );
+        let report = relay.clone();
+        let shutdown = async move {
+            while !stop.load(Ordering::Relaxed) {
+                tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+            }
+            let stats = report.stats();
+            println!(
+                "rtrl serve: stopping; {} batches ({} steps) in, {} out, {} dropped, {} calls refused",
+                stats.batches_in,
+                stats.steps_in,
+                stats.batches_out,
+                stats.dropped_batches,
+                stats.rejected_calls
+            );
+        };
+        relay.serve(listener, &credentials, &remote, shutdown).await?;
+        anyhow::Ok(())
+    })
+}
+
+/// `--gen-cert DIR`: relay.crt, relay.key and token, the key and token readable by the owner
+/// only.
+fn write_certificate(dir: &Path, hosts: &[String]) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let (certificate, key, token) = generate_certificate(hosts)?;
+    let files = [
+        ("relay.crt", certificate, false),
+        ("relay.key", key, true),
+        ("token", format!("{token}\n"), true),
+    ];
+    for (name, text, secret) in files {
+        let path = dir.join(name);
+        anyhow::ensure!(
+            !path.exists(),
+            "{} exists: remove it to make new credentials",
+            path.display()
+        );
+        write_atomically(&path, text.as_bytes())?;
+        #[cfg(unix)]
+        if secret {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))?;
+        }
+        #[cfg(not(unix))]
+        let _ = secret;
+    }
+    let names = ["localhost", "127.0.0.1"]
+        .iter()
+        .map(|s| s.to_string())
+        .chain(hosts.iter().cloned())
+        .collect::<Vec<_>>()
+        .join(", ");
+    println!(
+        "wrote {0}/relay.crt (valid for {names}), {0}/relay.key and {0}/token.\n\
+         relay:   rtrl serve --cert {0}/relay.crt --key {0}/relay.key --token-file {0}/token\n\
+         others:  copy relay.crt and token, then --relay HOST:7700 --cert relay.crt --token-file token",
+        dir.display()
+    );
+    Ok(())
+}
+
+pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
+    // Where the relay is and how to reach it are this machine's, not the run's.
+    let mut remote = config.remote.clone();
+    let (dir, mut config) = match &args.resume {
+        Some(dir) => (
+            dir.clone(),
+            Config::load(&dir.join(CONFIG_FILE)).context("resuming: the run's config")?,
+        ),
+        None => (trainer_folder(args.out.as_deref(), config)?, config.clone()),
+    };
+    args.connection.apply(&mut remote);
+    if let Some(relay) = &args.relay {
+        remote.relay = relay.clone();
+    }
+    if let Some(steps) = args.steps {
+        config.train.steps = steps;
+    }
+    let credentials = Credentials::load(&remote, args.connection.insecure, false)?;
+    let device = config.device.resolve().context("choosing the device")?;
+    tch::manual_seed(config.seed as i64);
+    let env = make_env(&config, config.seed)?;
+    let (space, action_dim) = (env.observation_space(), env.action_space().dim);
+    drop(env);
+    let learner = build_learner(&space, action_dim, config.learner.clone(), device)
+        .map_err(anyhow::Error::msg)?;
+    let metadata = BTreeMap::from([(CONFIG_KEY.to_string(), config.to_toml())]);
+    let mut learning = Learning::new(
+        learner,
+        &space,
+        action_dim,
+        config.train.clone(),
+        &dir,
+        metadata,
+    );
+    match &args.resume {
+        Some(_) => learning.resume()?,
+        None => write_atomically(&dir.join(CONFIG_FILE), config.to_toml().as_bytes())?,
+    }
+    println!(
+        "rtrl trainer: {:?} (observation: {space}) on {device:?}, {} samples from the relay at {}, run folder {}",
+        config.learner.algorithm,
+        config.train.steps,
+        remote.relay,
+        dir.display()
+    );
+    let settings = TrainerSettings {
+        name: format!("trainer-{}", std::process::id()),
+        relay: remote.relay.clone(),
+        credentials,
+        config: remote,
+        seed: config.seed,
+    };
+    let mut trainer = RemoteTrainer::new(learning, settings);
+    let stop = stop_flag()?;
+    let mut log = RunLog::open(&dir)?;
+    let bar = progress_bar(config.train.steps as u64);
+    bar.set_position(trainer.learning().counters().env_steps);
+    let mut failure = None;
+    trainer.run(&stop, |event| {
+        let result = match event {
+            TrainerEvent::Train(event) => log.record(&event, &bar),
+            TrainerEvent::Published(version) => {
+                log.published(version);
+                Ok(())
+            }
+            TrainerEvent::Rejected { worker, reason } => {
+                bar.suspend(|| tracing::warn!(worker, "discarded a sample batch: {reason}"));
+                Ok(())
+            }
+            TrainerEvent::Connected => {
+                bar.suspend(|| println!("connected to the relay again"));
+                Ok(())
+            }
+            TrainerEvent::Disconnected(reason) => {
+                bar.suspend(|| println!("relay away ({reason}): waiting for it"));
+                Ok(())
+            }
+        };
+        if let Err(error) = result {
+            failure.get_or_insert(error);
+        }
+    })?;
+    bar.finish_and_clear();
+    if let Some(error) = failure {
+        return Err(error.context("writing the run's reports"));
+    }
+    let counters = trainer.learning().counters();
+    println!(
+        "{} samples, {} updates in {:.1} min; policy {} (drive it: rtrl run --policy {})",
+        counters.env_steps,
+        counters.updates,
+        counters.wall_seconds / 60.0,
+        dir.join(agent::learn::POLICY_FILE).display(),
+        dir.display()
+    );
+    Ok(())
+}
+
+/// `--out`, or `runs/remote-ALGORITHM-seedSEED` with `-2`, `-3`… when taken.
+fn trainer_folder(out: Option<&Path>, config: &Config) -> anyhow::Result<PathBuf> {
+    if let Some(out) = out {
+        anyhow::ensure!(
+            !out.join(CONFIG_FILE).exists(),
+            "{} already holds a run: continue it with --resume, or choose another --out",
+            out.display()
+        );
+        return Ok(out.into());
+    }
+    let base = format!(
+        "runs/remote-{:?}-seed{}",
+        config.learner.algorithm, config.seed
+    )
+    .to_lowercase();
+    let mut dir = PathBuf::from(&base);
+    let mut k = 2;
+    while dir.exists() {
+        dir = PathBuf::from(format!("{base}-{k}"));
+        k += 1;
+    }
+    Ok(dir)
+}
+
+pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {
+    let mut remote = config.remote.clone();
+    args.connection.apply(&mut remote);
+    if let Some(relay) = &args.relay {
+        remote.relay = relay.clone();
+    }
+    if let Some(rate) = args.max_rate {
+        anyhow::ensure!(
+            rate > 0.0 && rate.is_finite(),
+            "--max-rate {rate} must be positive"
+        );
+    }
+    let name = args.name.clone().unwrap_or_else(|| {
+        let host = std::fs::read_to_string("/etc/hostname")
+            .map(|h| h.trim().to_owned())
+            .unwrap_or_else(|_| std::env::var("COMPUTERNAME").unwrap_or_else(|_| "worker".into()));
+        format!("{host}-{}", std::process::id())
+    });
+    let settings = WorkerSettings {
+        name: name.clone(),
+        relay: remote.relay.clone(),
+        credentials: Credentials::load(&remote, args.connection.insecure, false)?,
+        config: remote,
+        seed: config.seed,
+        max_rate: args.max_rate,
+        episodes: args.episodes,
+        verify_samples: args.verify_samples || cfg!(debug_assertions),
+        device: config.device.resolve().context("choosing the device")?,
+    };
+    let stop = stop_flag()?;
+    println!(
+        "rtrl worker {name}: {} env, samples to the relay at {}",
+        if args.live { "live" } else { "synthetic" },
+        settings.relay
+    );
+    let on_event = |event: WorkerEvent<'_>| match event {
+        WorkerEvent::Episode(e) => println!(
+            "episode {}: return {:.1}, {} steps{} (weights v{})",
+            e.episode,
+            e.episode_return,
+            e.length,
+            match (e.finished, e.lap_time) {
+                (true, Some(lap)) => format!(", finished in {lap:.2} s"),
+                _ => String::new(),
+            },
+            e.policy_version
+        ),
+        WorkerEvent::Weights { version, updates } => {
+            println!("weights v{version} in use ({updates} updates)")
+        }
+        WorkerEvent::Disconnected(reason) => {
+            println!("relay away ({reason}): driving on, buffering samples")
+        }
+        WorkerEvent::Connected => println!("connected to the relay again"),
+        WorkerEvent::Dropped { steps, total } => tracing::warn!(
+            steps,
+            total,
+            "the buffer is full: dropped the oldest samples"
+        ),
+    };
+    let report = if args.live {
+        let racing = config.racing();
+        let interface = LiveRacing::connect(&config.live, &racing, &config.keyboard)?;
+        let mut env = RealTimeEnv::new(interface, racing.timing.clone())?;
+        worker::run(&mut env, &settings, &stop, on_event)?
+    } else {
+        let mut env = make_env(config, config.seed)?;
+        worker::run(&mut env, &settings, &stop, on_event)?
+    };
+    println!("rtrl worker {name}: {}", serde_json::to_string(&report)?);
+    Ok(())
+}
