@@ -48,6 +48,10 @@ pub struct BenchArgs {
     /// `--device`.
     #[arg(long)]
     learn: bool,
+    /// Remote training on loopback: samples/s from workers to the trainer through a TLS relay,
+    /// and the latency of a weight broadcast, lidar and images.
+    #[arg(long)]
+    remote: bool,
     /// Updates timed by --learn.
     #[arg(long, default_value_t = 500)]
     updates: usize,
@@ -58,9 +62,9 @@ pub struct BenchArgs {
 
 pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
     anyhow::ensure!(
-        args.real_time_loop || args.env || args.learn,
+        args.real_time_loop || args.env || args.learn || args.remote,
         "say what to time: --loop (the real-time loop), --env (the synthetic env), --learn (SAC \
-         updates)"
+         updates), --remote (samples and weights through a relay)"
     );
     anyhow::ensure!(
         args.hz.iter().all(|&hz| hz > 0.0 && hz <= 10_000.0) && args.steps >= 2,
@@ -74,6 +78,9 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
     }
     if args.learn {
         bench_learn(config, &args)?;
+    }
+    if args.remote {
+        crate::bench_remote::run(config, args.json)?;
     }
     if args.real_time_loop {
         for &hz in &args.hz {

@@ -1,6 +1,7 @@
 //! `rtrl`: the command line. Wiring only: every capability lives in a workspace crate.
 
 mod bench;
+mod bench_remote;
 mod config;
 mod keys;
 mod observe;

@@ -380,7 +380,9 @@ pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {
         WorkerEvent::Disconnected(reason) => {
             println!("relay away ({reason}): driving on, buffering samples")
         }
-        WorkerEvent::Connected => println!("connected to the relay again"),
+        WorkerEvent::Connected { steps_while_away } => println!(
+            "connected to the relay again ({steps_while_away} steps driven while it was away)"
+        ),
         WorkerEvent::Dropped { steps, total } => tracing::warn!(
             steps,
             total,

@@ -206,6 +206,29 @@ fn bench_loop_prints_the_achieved_period_and_jitter_as_json() {
 }
 
 #[test]
+fn bench_remote_prints_samples_per_second_and_broadcast_latency_for_lidar_and_images() {
+    let out = rtrl(&["bench", "--remote", "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let lines: Vec<serde_json::Value> = text(&out.stdout)
+        .lines()
+        .map(|line| serde_json::from_str(line).expect("one JSON object a line"))
+        .collect();
+    assert_eq!(lines.len(), 2);
+    for (line, pipeline) in lines.iter().zip(["lidar", "images"]) {
+        assert_eq!(line["remote"], pipeline);
+        assert!(line["samples_per_second"].as_f64().unwrap() > 0.0, "{line}");
+        let (p50, max) = (
+            line["broadcast_ms_p50"].as_f64().unwrap(),
+            line["broadcast_ms_max"].as_f64().unwrap(),
+        );
+        assert!(0.0 < p50 && p50 <= max, "{line}");
+        assert!(line["weights_bytes"].as_u64().unwrap() > 100_000, "{line}");
+    }
+    // Only each step's new frame travels: far less than its 4 × 64 × 64 stack.
+    assert!(lines[1]["bytes_per_step"].as_f64().unwrap() < 16_384.0 / 2.0);
+}
+
+#[test]
 fn bench_without_a_subject_says_what_it_can_time() {
     let out = rtrl(&["bench"]);
     assert!(!out.status.success());

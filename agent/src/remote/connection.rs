@@ -300,3 +300,29 @@ pub fn generate_certificate(hosts: &[String]) -> Result<(String, String, String)
         token,
     ))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plain_text_is_refused_off_loopback() {
+        let insecure = Credentials {
+            token: "0123456789abcdef".into(),
+            transport: Transport::Insecure,
+        };
+        assert!(check_insecure(&insecure, "127.0.0.1:7700").is_ok());
+        assert!(check_insecure(&insecure, "localhost:7700").is_ok());
+        let error = check_insecure(&insecure, "10.1.2.3:7700").unwrap_err();
+        assert!(error.to_string().contains("loopback only"), "{error}");
+    }
+
+    #[test]
+    fn a_generated_certificate_names_its_hosts_and_comes_with_a_long_token() {
+        let (certificate, key, token) = generate_certificate(&["gpu-server".into()]).unwrap();
+        assert!(certificate.starts_with("-----BEGIN CERTIFICATE-----"));
+        assert!(key.contains("PRIVATE KEY"));
+        assert_eq!(token.len(), 32);
+        assert!(generate_certificate(&["host:7700".into()]).is_err());
+    }
+}

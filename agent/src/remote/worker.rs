@@ -54,7 +54,10 @@ pub enum WorkerEvent<'a> {
     },
     /// The relay cannot be reached: driving on, buffering.
     Disconnected(&'a str),
-    Connected,
+    /// The relay is back; the env loop drove this many steps while it was away.
+    Connected {
+        steps_while_away: u64,
+    },
     /// The buffer was full: its oldest steps were dropped.
     Dropped {
         steps: u64,
@@ -201,8 +204,11 @@ pub fn run<E: Env>(
         *last_batch = Instant::now();
         Ok(())
     };
-    let drain = |arrived: &mut Option<(u64, u64, Box<Policy>)>,
-                 on_event: &mut dyn FnMut(WorkerEvent<'_>)|
+    // The step count when the relay went away.
+    let mut away_since: Option<u64> = None;
+    let mut drain = |arrived: &mut Option<(u64, u64, Box<Policy>)>,
+                     steps: u64,
+                     on_event: &mut dyn FnMut(WorkerEvent<'_>)|
      -> Result<(), RemoteError> {
         while let Ok(event) = incoming.try_recv() {
             match event {
@@ -211,8 +217,13 @@ pub fn run<E: Env>(
                     updates,
                     policy,
                 } => *arrived = Some((version, updates, policy)),
-                NetEvent::Connected => on_event(WorkerEvent::Connected),
-                NetEvent::Disconnected(reason) => on_event(WorkerEvent::Disconnected(&reason)),
+                NetEvent::Connected => on_event(WorkerEvent::Connected {
+                    steps_while_away: steps - away_since.take().unwrap_or(steps),
+                }),
+                NetEvent::Disconnected(reason) => {
+                    away_since = Some(steps);
+                    on_event(WorkerEvent::Disconnected(&reason));
+                }
                 NetEvent::Fatal(error) => return Err(error),
             }
         }
@@ -222,7 +233,7 @@ pub fn run<E: Env>(
     'episodes: while !stop.load(Ordering::Relaxed)
         && settings.episodes.is_none_or(|n| report.episodes < n)
     {
-        drain(&mut arrived, &mut on_event)?;
+        drain(&mut arrived, report.steps, &mut on_event)?;
         swap(&mut policy, &mut arrived, &mut report, &mut on_event);
         let episode = report.episodes;
         let (mut observation, _) = env.reset(Some(episode_seed(settings.seed, episode)))?;
@@ -233,7 +244,7 @@ pub fn run<E: Env>(
             ..EpisodeSummary::default()
         };
         loop {
-            drain(&mut arrived, &mut on_event)?;
+            drain(&mut arrived, report.steps, &mut on_event)?;
             if settings.config.swap == Swap::Immediate {
                 swap(&mut policy, &mut arrived, &mut report, &mut on_event);
             }
