@@ -166,10 +166,19 @@ pub async fn connect(
             .tls_config(tls)
             .map_err(|e| RemoteError::Setup(format!("TLS: {e}")))?;
     }
-    let channel = endpoint
-        .connect()
-        .await
-        .map_err(|e| unreachable(error_chain(&e)))?;
+    let channel = endpoint.connect().await.map_err(|e| {
+        let chain = error_chain(&e);
+        if chain.contains("certificate") {
+            // Not something a retry mends.
+            RemoteError::Setup(format!(
+                "TLS with the relay at {address} failed ({chain}): `relay` must name a host the \
+                 relay's certificate was made for (rtrl serve --gen-cert --host NAME) and \
+                 `cert` must be that certificate"
+            ))
+        } else {
+            unreachable(chain)
+        }
+    })?;
     let token = format!("Bearer {}", credentials.token)
         .parse()
         .map_err(|_| RemoteError::Setup("the token is not a valid header value".into()))?;

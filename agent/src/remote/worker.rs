@@ -298,6 +298,7 @@ pub fn run<E: Env>(
     // What is still buffered gets 10 s to reach the relay.
     let deadline = Instant::now() + Duration::from_secs(10);
     while outbox.len() > 0 && Instant::now() < deadline {
+        drain(&mut arrived, report.steps, &mut on_event)?;
         std::thread::sleep(Duration::from_millis(20));
     }
     report.unsent_batches = outbox.len();
