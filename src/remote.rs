@@ -18,7 +18,9 @@ use anyhow::Context;
 use clap::Args;
 
 use crate::config::Config;
-use crate::train::{CONFIG_FILE, CONFIG_KEY, RunLog, make_env, progress_bar};
+use crate::train::{
+    CONFIG_FILE, CONFIG_KEY, RunLog, algorithm_name, make_env, new_run_folder, progress_bar,
+};
 
 /// Where the relay is and how to trust it: flags over `[remote]`.
 #[derive(Args, Debug, Clone)]
@@ -213,7 +215,14 @@ pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
             dir.clone(),
             Config::load(&dir.join(CONFIG_FILE)).context("resuming: the run's config")?,
         ),
-        None => (trainer_folder(args.out.as_deref(), config)?, config.clone()),
+        None => {
+            let name = format!(
+                "remote-{}-seed{}",
+                algorithm_name(config.learner.algorithm).to_lowercase(),
+                config.seed
+            );
+            (new_run_folder(args.out.as_deref(), &name)?, config.clone())
+        }
     };
     args.connection.apply(&mut remote);
     if let Some(relay) = &args.relay {
@@ -244,8 +253,8 @@ pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
         None => write_atomically(&dir.join(CONFIG_FILE), config.to_toml().as_bytes())?,
     }
     println!(
-        "rtrl trainer: {:?} (observation: {space}) on {device:?}, {} samples from the relay at {}, run folder {}",
-        config.learner.algorithm,
+        "rtrl trainer: {} (observation: {space}) on {device:?}, {} samples from the relay at {}, run folder {}",
+        algorithm_name(config.learner.algorithm),
         config.train.steps,
         remote.relay,
         dir.display()
@@ -301,30 +310,6 @@ pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
         dir.display()
     );
     Ok(())
-}
-
-/// `--out`, or `runs/remote-ALGORITHM-seedSEED` with `-2`, `-3`… when taken.
-fn trainer_folder(out: Option<&Path>, config: &Config) -> anyhow::Result<PathBuf> {
-    if let Some(out) = out {
-        anyhow::ensure!(
-            !out.join(CONFIG_FILE).exists(),
-            "{} already holds a run: continue it with --resume, or choose another --out",
-            out.display()
-        );
-        return Ok(out.into());
-    }
-    let base = format!(
-        "runs/remote-{:?}-seed{}",
-        config.learner.algorithm, config.seed
-    )
-    .to_lowercase();
-    let mut dir = PathBuf::from(&base);
-    let mut k = 2;
-    while dir.exists() {
-        dir = PathBuf::from(format!("{base}-{k}"));
-        k += 1;
-    }
-    Ok(dir)
 }
 
 pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {

@@ -362,7 +362,7 @@ fn env_name(config: &Config) -> String {
     }
 }
 
-fn algorithm_name(algorithm: Algorithm) -> &'static str {
+pub fn algorithm_name(algorithm: Algorithm) -> &'static str {
     match algorithm {
         Algorithm::Sac => "SAC",
         Algorithm::Rtac => "RTAC",
@@ -372,6 +372,21 @@ fn algorithm_name(algorithm: Algorithm) -> &'static str {
 
 /// `--out`, or `runs/ALGORITHM-TRACK-seedSEED` with `-2`, `-3`… when taken.
 fn run_folder(out: Option<&Path>, config: &Config) -> anyhow::Result<PathBuf> {
+    let world = match config.train.env {
+        TrainEnv::Sim => config.sim.track.as_str(),
+        TrainEnv::Pendulum => "pendulum",
+    };
+    let delayed = if config.train.delayed { "-delayed" } else { "" };
+    let name = format!(
+        "{}-{world}{delayed}-seed{}",
+        algorithm_name(config.learner.algorithm).to_lowercase(),
+        config.seed
+    );
+    new_run_folder(out, &name)
+}
+
+/// `out` if it holds no run yet, or `runs/NAME` with `-2`, `-3`… when taken.
+pub fn new_run_folder(out: Option<&Path>, name: &str) -> anyhow::Result<PathBuf> {
     if let Some(out) = out {
         anyhow::ensure!(
             !out.join(CONFIG_FILE).exists(),
@@ -380,20 +395,10 @@ fn run_folder(out: Option<&Path>, config: &Config) -> anyhow::Result<PathBuf> {
         );
         return Ok(out.into());
     }
-    let world = match config.train.env {
-        TrainEnv::Sim => config.sim.track.as_str(),
-        TrainEnv::Pendulum => "pendulum",
-    };
-    let delayed = if config.train.delayed { "-delayed" } else { "" };
-    let base = format!(
-        "runs/{}-{world}{delayed}-seed{}",
-        algorithm_name(config.learner.algorithm).to_lowercase(),
-        config.seed
-    );
-    let taken = |path: &Path| path.exists();
+    let base = format!("runs/{name}");
     let mut dir = PathBuf::from(&base);
     let mut k = 2;
-    while taken(&dir) {
+    while dir.exists() {
         dir = PathBuf::from(format!("{base}-{k}"));
         k += 1;
     }
