@@ -1,5 +1,6 @@
-//! `rtrl bench`: time the real-time loop at several rates (with a scripted world and with the
-//! live `rtrl sim` window), and the synthetic env's steps per second.
+//! `rtrl bench`: time the real-time loop at several rates with a scripted world, the live loop
+//! on the `rtrl sim` window (step and continuous capture), the synthetic env's steps per
+//! second, learning and remote training.
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
@@ -8,11 +9,13 @@ use std::time::{Duration, Instant};
 
 use agent::env::sim::RacingSettings;
 use agent::env::{
-    Benchmarks, Delays, Env, EnvError, ImageShape, LiveConfig, LiveRacing, Observation,
-    ObservationSpace, Pipeline, RealTimeEnv, RealTimeInterface, ScriptedWorld, SimEnv,
-    follow_the_gap,
+    CaptureTiming, Delays, Env, EnvError, ImageShape, LiveConfig, LiveRacing, LoopReport,
+    Observation, ObservationSpace, Pipeline, RealTimeConfig, RealTimeEnv, RealTimeInterface,
+    ScriptedWorld, SimEnv, follow_the_gap,
 };
-use agent::learn::{Algorithm, InputShape, LearnerConfig, ReplayMemory, Transition, build_learner};
+use agent::learn::{
+    Algorithm, InputShape, Learner, LearnerConfig, ReplayMemory, Transition, build_learner,
+};
 use anyhow::Context;
 use capture::WindowError;
 use clap::Args;
@@ -27,19 +30,22 @@ use crate::config::Config;
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
-    /// Time the real-time loop at each rate of --hz.
+    /// Time the real-time loop at each rate of --hz with a scripted world (the loop's own
+    /// timing, nothing captured).
     #[arg(long = "loop")]
     real_time_loop: bool,
     /// Rates for --loop, Hz.
     #[arg(long, value_delimiter = ',', default_value = "20,50,100,200")]
     hz: Vec<f64>,
-    /// Steps per rate for --loop.
+    /// Steps per rate for --loop and --live.
     #[arg(long, default_value_t = 1000)]
     steps: usize,
-    /// With --loop: only the scripted world, not the live `rtrl sim` window (which needs an X
-    /// display).
+    /// The live loop on the `rtrl sim` window it starts (needs an X display): 20 Hz with the
+    /// capture at a step's offset, then 50 and 100 Hz with continuous capture — period, start
+    /// jitter, observation age, timeouts, and the window capture, lidar, inference (a policy
+    /// of the config's networks) and control times.
     #[arg(long)]
-    scripted_only: bool,
+    live: bool,
     /// Steps per second of the synthetic env (lidar and images) with the autopilot driving.
     #[arg(long)]
     env: bool,
@@ -62,9 +68,10 @@ pub struct BenchArgs {
 
 pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
     anyhow::ensure!(
-        args.real_time_loop || args.env || args.learn || args.remote,
-        "say what to time: --loop (the real-time loop), --env (the synthetic env), --learn (SAC \
-         updates), --remote (samples and weights through a relay)"
+        args.real_time_loop || args.live || args.env || args.learn || args.remote,
+        "say what to time: --loop (the real-time loop), --live (the loop on the rtrl sim \
+         window), --env (the synthetic env), --learn (SAC updates), --remote (samples and \
+         weights through a relay)"
     );
     anyhow::ensure!(
         args.hz.iter().all(|&hz| hz > 0.0 && hz <= 10_000.0) && args.steps >= 2,
@@ -85,29 +92,77 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
     if args.real_time_loop {
         for &hz in &args.hz {
             let (world, _log) = ScriptedWorld::new(vec![0.0; 3]);
-            let env = RealTimeEnv::new(world, config.real_time.at_rate(hz))?;
-            report(&args, "scripted", hz, drive(env, &args, hz, stop)?);
-        }
-        if args.scripted_only {
-            return Ok(());
-        }
-        if std::env::var_os("DISPLAY").is_none() {
-            println!("live: skipped (no DISPLAY; ./x test starts Xvfb, or pass --scripted-only)");
-            return Ok(());
-        }
-        let sim = SimProcess::start()?;
-        let live = LiveConfig {
-            telemetry: sim.address.clone(),
-            ..config.live.clone()
-        };
-        let racing = config.racing();
-        for &hz in &args.hz {
-            let interface = connect_when_shown(&live, &racing, &config.keyboard)?;
-            let env = RealTimeEnv::new(interface, config.real_time.at_rate(hz))?;
-            report(&args, "live sim", hz, drive(env, &args, hz, stop)?);
+            let timing = config.real_time.at_rate(hz);
+            let mut env = RealTimeEnv::new(world, timing.clone())?;
+            drive(&mut env, &args, &timing, None, stop)?;
+            report(&args, "scripted", &timing, env.benchmarks().report(), None);
         }
     }
+    if args.live {
+        bench_live(config, &args, stop)?;
+    }
     Ok(())
+}
+
+/// The rates and capture modes `--live` times.
+const LIVE_RUNS: [(f64, CaptureTiming); 3] = [
+    (20.0, CaptureTiming::Step),
+    (50.0, CaptureTiming::Continuous),
+    (100.0, CaptureTiming::Continuous),
+];
+
+/// The live loop on a `rtrl sim` window started for it, driven by the gap-following driver
+/// while a policy of the config's networks (untrained) infers on every observation.
+fn bench_live(config: &Config, args: &BenchArgs, stop: &AtomicBool) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        std::env::var_os("DISPLAY").is_some(),
+        "--live needs an X display for the rtrl sim window (`./x test` starts Xvfb; or run \
+         `Xvfb :99 & openbox &` and set DISPLAY=:99)"
+    );
+    let sim = SimProcess::start()?;
+    let live = LiveConfig {
+        telemetry: sim.address.clone(),
+        ..config.live.clone()
+    };
+    let racing = config.racing();
+    tch::set_num_threads(1);
+    for (hz, capture) in LIVE_RUNS {
+        let interface = connect_when_shown(&live, &racing, &config.keyboard)?;
+        let timing = RealTimeConfig {
+            capture,
+            ..config.real_time.at_rate(hz)
+        };
+        let mut env = RealTimeEnv::new(interface, timing.clone())?;
+        let learner = build_learner(
+            &env.observation_space(),
+            env.action_space().dim,
+            config.learner.clone(),
+            tch::Device::Cpu,
+        )
+        .map_err(anyhow::Error::msg)?;
+        drive(&mut env, args, &timing, Some(&*learner), stop)?;
+        let observe = env.interface().timings();
+        let parts = ObservePartsMs {
+            window_capture_ms: observe.capture.mean() * 1e3,
+            observation_ms: observe.observation.mean() * 1e3,
+        };
+        report(
+            args,
+            "live sim",
+            &timing,
+            env.benchmarks().report(),
+            Some(parts),
+        );
+    }
+    Ok(())
+}
+
+/// The parts of a live observation, mean milliseconds.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+struct ObservePartsMs {
+    window_capture_ms: f64,
+    /// The lidar (or image stack) and the rest of the observation.
+    observation_ms: f64,
 }
 
 /// Connects to the sim window, giving the window manager up to 5 s to show it.
@@ -127,13 +182,15 @@ fn connect_when_shown(
     }
 }
 
-/// Runs `steps` steps (resetting at episode ends) with the gap-following driver.
+/// Runs `steps` steps (resetting at episode ends) with the gap-following driver; `policy`, when
+/// given, also acts on every observation (its action unused), as inference would.
 fn drive<I: RealTimeInterface>(
-    mut env: RealTimeEnv<I>,
+    env: &mut RealTimeEnv<I>,
     args: &BenchArgs,
-    hz: f64,
+    timing: &RealTimeConfig,
+    policy: Option<&dyn Learner>,
     stop: &AtomicBool,
-) -> anyhow::Result<Benchmarks> {
+) -> anyhow::Result<()> {
     let space = env.observation_space();
     let lidar = space
         .segments
@@ -143,10 +200,17 @@ fn drive<I: RealTimeInterface>(
     let bar = ProgressBar::new(args.steps as u64).with_style(
         ProgressStyle::with_template("{msg} {bar:30} {pos}/{len} steps").expect("a valid template"),
     );
-    bar.set_message(format!("{hz} Hz"));
+    bar.set_message(format!(
+        "{} Hz {:?}",
+        1.0 / timing.time_step,
+        timing.capture
+    ));
     let (mut observation, _) = env.reset(None)?;
     for _ in 0..args.steps {
         anyhow::ensure!(!stop.load(Ordering::Relaxed), "interrupted");
+        if let Some(policy) = policy {
+            policy.act(&observation, true);
+        }
         let action = match lidar {
             Some(len) => follow_the_gap(&observation.floats, len / 4, 4, 50.0).to_vec(),
             None => vec![0.0; env.action_space().dim],
@@ -160,40 +224,43 @@ fn drive<I: RealTimeInterface>(
         bar.inc(1);
     }
     bar.finish_and_clear();
-    Ok(env.benchmarks().clone())
+    Ok(())
 }
 
-fn report(args: &BenchArgs, world: &str, hz: f64, b: Benchmarks) {
-    let ms = |s: f64| s * 1e3;
-    let result = json!({
-        "world": world,
-        "hz": hz,
-        "steps": b.time_step.count() + 1,
-        "nominal_period_ms": 1e3 / hz,
-        "mean_period_ms": ms(b.time_step.mean()),
-        "period_std_ms": ms(b.time_step.deviation()),
-        "jitter_p50_ms": ms(b.start_jitter(0.5)),
-        "jitter_p99_ms": ms(b.start_jitter(0.99)),
-        "timeouts": b.timeouts,
-        "capture_offset_ms": ms(b.capture_offset.mean()),
-        "send_control_ms": ms(b.send_control.mean()),
-        "observe_ms": ms(b.observe.mean()),
-        "join_ms": ms(b.join.mean()),
-    });
+fn report(
+    args: &BenchArgs,
+    world: &str,
+    timing: &RealTimeConfig,
+    figures: LoopReport,
+    parts: Option<ObservePartsMs>,
+) {
+    let hz = 1.0 / timing.time_step;
     if args.json {
+        let mut result = json!({
+            "world": world,
+            "hz": hz,
+            "capture": timing.capture,
+            "nominal_period_ms": timing.time_step * 1e3,
+        });
+        let fields = [serde_json::to_value(&figures), serde_json::to_value(parts)];
+        for value in fields.into_iter().flatten() {
+            if let (Some(result), serde_json::Value::Object(more)) = (result.as_object_mut(), value)
+            {
+                result.extend(more);
+            }
+        }
         println!("{result}");
     } else {
+        let parts = parts.map_or(String::new(), |p| {
+            format!(
+                " (window {:.2} ms, lidar {:.3} ms)",
+                p.window_capture_ms, p.observation_ms
+            )
+        });
         println!(
-            "{world:>9} {hz:>6} Hz: period {:.3} ± {:.3} ms (nominal {:.3}), start jitter p50 \
-             {:.3} ms p99 {:.3} ms, {} timeouts; observe {:.3} ms, send {:.3} ms",
-            ms(b.time_step.mean()),
-            ms(b.time_step.deviation()),
-            1e3 / hz,
-            ms(b.start_jitter(0.5)),
-            ms(b.start_jitter(0.99)),
-            b.timeouts,
-            ms(b.observe.mean()),
-            ms(b.send_control.mean()),
+            "{world:>9} {hz:>6} Hz {:?}: {}{parts}",
+            timing.capture,
+            figures.line()
         );
     }
 }

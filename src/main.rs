@@ -10,6 +10,7 @@ mod record;
 mod remote;
 mod sim;
 mod train;
+mod train_live;
 
 use std::path::PathBuf;
 

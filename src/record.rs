@@ -6,6 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
+use agent::env::LiveConfig;
 use agent::env::sim::SimConfig;
 use agent::learn::demonstration::record_autopilot;
 use anyhow::Context;
@@ -27,9 +28,13 @@ pub struct RecordArgs {
     /// With --sim: the track.
     #[arg(long, default_value = "classic")]
     track: String,
-    /// Where to write the path (default with --sim: tracks/paths/TRACK.path.json).
+    /// Where to write the path (default: tracks/paths/MAP.path.json with --map, where the
+    /// trackmania profile looks for it; tracks/paths/TRACK.path.json with --sim).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// The TrackMania map being driven: names the path file (`[live] map` finds it).
+    #[arg(long, conflicts_with = "sim")]
+    map: Option<String>,
     /// Metres between the path's points.
     #[arg(long, default_value_t = 0.1)]
     spacing: f64,
@@ -82,10 +87,11 @@ pub fn run(args: RecordArgs, config: &Config) -> anyhow::Result<()> {
             out,
         )
     } else {
-        let out = args
-            .out
-            .clone()
-            .context("--out FILE is needed when recording the feed")?;
+        let out = match (&args.out, &args.map) {
+            (Some(out), _) => out.clone(),
+            (None, Some(map)) => LiveConfig::map_path(map),
+            (None, None) => anyhow::bail!("name the map (--map NAME) or the file (--out FILE)"),
+        };
         (
             feed_lap(&args)?,
             format!("telemetry {}", args.telemetry),

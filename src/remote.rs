@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use agent::env::{Env, LiveRacing, RealTimeEnv};
+use agent::env::{Env, LiveRacing, ObservationSpace, RealTimeEnv};
 use agent::learn::checkpoint::write_atomically;
 use agent::learn::{Learning, build_learner};
 use agent::remote::trainer::{TrainerEvent, TrainerSettings};
@@ -232,26 +232,11 @@ pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
         config.train.steps = steps;
     }
     let credentials = Credentials::load(&remote, args.connection.insecure, false)?;
-    let device = config.device.resolve().context("choosing the device")?;
-    tch::manual_seed(config.seed as i64);
     let env = make_env(&config, config.seed)?;
     let (space, action_dim) = (env.observation_space(), env.action_space().dim);
     drop(env);
-    let learner = build_learner(&space, action_dim, config.learner.clone(), device)
-        .map_err(anyhow::Error::msg)?;
-    let metadata = BTreeMap::from([(CONFIG_KEY.to_string(), config.to_toml())]);
-    let mut learning = Learning::new(
-        learner,
-        &space,
-        action_dim,
-        config.train.clone(),
-        &dir,
-        metadata,
-    );
-    match &args.resume {
-        Some(_) => learning.resume()?,
-        None => write_atomically(&dir.join(CONFIG_FILE), config.to_toml().as_bytes())?,
-    }
+    let (learning, device) =
+        start_learning(&config, &dir, args.resume.is_some(), &space, action_dim)?;
     println!(
         "rtrl trainer: {} (observation: {space}) on {device:?}, {} samples from the relay at {}, run folder {}",
         algorithm_name(config.learner.algorithm),
@@ -268,11 +253,61 @@ pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
     };
     let mut trainer = RemoteTrainer::new(learning, settings);
     let stop = stop_flag()?;
-    let mut log = RunLog::open(&dir)?;
-    let bar = progress_bar(config.train.steps as u64);
+    run_trainer(&mut trainer, &stop, &dir)?;
+    let counters = trainer.learning().counters();
+    println!(
+        "{} samples, {} updates in {:.1} min; policy {} (drive it: rtrl run --policy {})",
+        counters.env_steps,
+        counters.updates,
+        counters.wall_seconds / 60.0,
+        dir.join(agent::learn::POLICY_FILE).display(),
+        dir.display()
+    );
+    Ok(())
+}
+
+/// The learning of the run in `dir` for observations of `space`, and its device: resumed from
+/// its checkpoint, or new (the run's config written).
+pub fn start_learning(
+    config: &Config,
+    dir: &Path,
+    resume: bool,
+    space: &ObservationSpace,
+    action_dim: usize,
+) -> anyhow::Result<(Learning, tch::Device)> {
+    let device = config.device.resolve().context("choosing the device")?;
+    tch::manual_seed(config.seed as i64);
+    let learner = build_learner(space, action_dim, config.learner.clone(), device)
+        .map_err(anyhow::Error::msg)?;
+    let metadata = BTreeMap::from([(CONFIG_KEY.to_string(), config.to_toml())]);
+    let mut learning = Learning::new(
+        learner,
+        space,
+        action_dim,
+        config.train.clone(),
+        dir,
+        metadata,
+    );
+    if resume {
+        learning.resume()?;
+    } else {
+        write_atomically(&dir.join(CONFIG_FILE), config.to_toml().as_bytes())?;
+    }
+    Ok((learning, device))
+}
+
+/// Learns from the relay's samples to the run's budget (or `stop`), its events into the run's
+/// reports and a progress bar.
+pub fn run_trainer(
+    trainer: &mut RemoteTrainer,
+    stop: &AtomicBool,
+    dir: &Path,
+) -> anyhow::Result<()> {
+    let mut log = RunLog::open(dir)?;
+    let bar = progress_bar(trainer.learning().config().steps as u64);
     bar.set_position(trainer.learning().counters().env_steps);
     let mut failure = None;
-    trainer.run(&stop, |event| {
+    trainer.run(stop, |event| {
         let result = match event {
             TrainerEvent::Train(event) => log.record(&event, &bar),
             TrainerEvent::Published(version) => {
@@ -297,19 +332,10 @@ pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
         }
     })?;
     bar.finish_and_clear();
-    if let Some(error) = failure {
-        return Err(error.context("writing the run's reports"));
+    match failure {
+        Some(error) => Err(error.context("writing the run's reports")),
+        None => Ok(()),
     }
-    let counters = trainer.learning().counters();
-    println!(
-        "{} samples, {} updates in {:.1} min; policy {} (drive it: rtrl run --policy {})",
-        counters.env_steps,
-        counters.updates,
-        counters.wall_seconds / 60.0,
-        dir.join(agent::learn::POLICY_FILE).display(),
-        dir.display()
-    );
-    Ok(())
 }
 
 pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {

@@ -9,7 +9,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use agent::env::sim::demonstration;
-use agent::env::{DelayedEnv, Env, LiveRacing, Pendulum, RealTimeEnv, SimEnv};
+use agent::env::{
+    DelayedEnv, Env, LiveProfile, LiveRacing, LoopReport, Pendulum, RealTimeEnv, SimEnv,
+};
 use agent::learn::checkpoint::write_atomically;
 use agent::learn::demonstration::prefill;
 use agent::learn::{Algorithm, TrainEnv};
@@ -57,6 +59,13 @@ pub struct TrainArgs {
     /// Sets `[train] delayed`: random delays from `[delays]` (DelayedEnv).
     #[arg(long)]
     delayed: bool,
+    /// Train against the live game (`[live]`: the `rtrl sim` window or TrackMania) in real
+    /// time, learning on a thread of its own so that updates never stall the control loop.
+    #[arg(long, conflicts_with_all = ["env", "delayed"])]
+    live: bool,
+    /// With --live: overrides `[live] profile` (sim or trackmania).
+    #[arg(long, requires = "live")]
+    profile: Option<LiveProfile>,
 }
 
 #[derive(Args, Debug)]
@@ -73,6 +82,9 @@ pub struct RunArgs {
     /// Drive the live game (this machine's `[live]` config) instead of the synthetic env.
     #[arg(long)]
     live: bool,
+    /// With --live: overrides `[live] profile` (sim or trackmania).
+    #[arg(long, requires = "live")]
+    profile: Option<LiveProfile>,
     /// One JSON object per lap, then the summary.
     #[arg(long)]
     json: bool,
@@ -98,6 +110,9 @@ pub struct LapSummary {
     pub env_steps: u64,
     pub updates: u64,
     pub wall_seconds: f64,
+    /// The live loop's timing (live runs only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub live_loop: Option<LoopReport>,
 }
 
 impl LapSummary {
@@ -164,7 +179,10 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
                 Config::load(&path).context("resuming: the run's config")?,
             )
         }
-        None => (run_folder(args.out.as_deref(), config)?, config.clone()),
+        None => (
+            run_folder(args.out.as_deref(), config, args.live)?,
+            config.clone(),
+        ),
     };
     if let Some(steps) = args.steps {
         config.train.steps = steps;
@@ -177,6 +195,10 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     );
     if let Some(track) = &args.track {
         config.sim.track = track.clone();
+        config.live.track = track.clone();
+    }
+    if let Some(profile) = args.profile {
+        config.live.profile = profile;
     }
     if let Some(algorithm) = args.algorithm {
         config.learner.algorithm = algorithm;
@@ -185,6 +207,9 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
         config.train.env = env;
     }
     config.train.delayed |= args.delayed;
+    if args.live {
+        return crate::train_live::train_live(config, &dir, args.resume.is_some());
+    }
     let device = config.device.resolve().context("choosing the device")?;
     tch::manual_seed(config.seed as i64);
     let env = make_env(&config, config.seed)?;
@@ -370,9 +395,15 @@ pub fn algorithm_name(algorithm: Algorithm) -> &'static str {
     }
 }
 
-/// `--out`, or `runs/ALGORITHM-TRACK-seedSEED` with `-2`, `-3`… when taken.
-fn run_folder(out: Option<&Path>, config: &Config) -> anyhow::Result<PathBuf> {
+/// `--out`, or `runs/ALGORITHM-TRACK-seedSEED` (`runs/ALGORITHM-live-TRACK-seedSEED` live,
+/// the map's name for TrackMania) with `-2`, `-3`… when taken.
+fn run_folder(out: Option<&Path>, config: &Config, live: bool) -> anyhow::Result<PathBuf> {
+    let live_world = match config.live.profile {
+        LiveProfile::Sim => format!("live-{}", config.live.track),
+        LiveProfile::Trackmania => format!("tm-{}", config.live.map.as_deref().unwrap_or("map")),
+    };
     let world = match config.train.env {
+        _ if live => live_world.as_str(),
         TrainEnv::Sim => config.sim.track.as_str(),
         TrainEnv::Pendulum => "pendulum",
     };
@@ -580,27 +611,38 @@ pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
     if let Some(track) = &args.track {
         config.sim.track = track.clone();
     }
-    let reports = if args.live {
+    let mut live = local.live.clone();
+    if let Some(profile) = args.profile {
+        live.profile = profile;
+    }
+    let (reports, live_loop) = if args.live {
         let racing = config.racing();
-        let interface = LiveRacing::connect(&local.live, &racing, &local.keyboard)?;
+        let interface = LiveRacing::connect(&live, &racing, &local.keyboard)?;
         let mut env = RealTimeEnv::new(interface, racing.timing.clone())?;
-        drive(&mut env, &policy, args.episodes)?
+        let laps = drive(&mut env, &policy, args.episodes)?;
+        (laps, Some(env.benchmarks().report()))
     } else {
         let mut env = make_env(&evaluation_config(&config), config.seed)?;
-        drive(&mut env, &policy, args.episodes)?
+        (drive(&mut env, &policy, args.episodes)?, None)
     };
     let reports: Vec<EpisodeReport> = reports.into_iter().map(|e| e.report).collect();
     print_laps(&reports, args.json)?;
-    let track = if args.live {
-        local.live.track.clone()
-    } else {
-        env_name(&config)
+    let track = match (args.live, live.profile) {
+        (false, _) => env_name(&config),
+        (true, LiveProfile::Sim) => live.track.clone(),
+        (true, LiveProfile::Trackmania) => live.map.clone().unwrap_or_else(|| "TrackMania".into()),
     };
-    let summary = LapSummary::new(&track, &reports);
+    let summary = LapSummary {
+        live_loop,
+        ..LapSummary::new(&track, &reports)
+    };
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
         println!("{}", summary.line());
+        if let Some(live_loop) = &summary.live_loop {
+            println!("live loop: {}", live_loop.line());
+        }
     }
     Ok(())
 }

@@ -173,14 +173,7 @@ fn the_readme_config_is_the_default_config() {
 #[test]
 fn bench_loop_prints_the_achieved_period_and_jitter_as_json() {
     let out = rtrl(&[
-        "bench",
-        "--loop",
-        "--scripted-only",
-        "--hz",
-        "100,200",
-        "--steps",
-        "100",
-        "--json",
+        "bench", "--loop", "--hz", "100,200", "--steps", "100", "--json",
     ]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let lines: Vec<serde_json::Value> = text(&out.stdout)

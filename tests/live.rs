@@ -10,7 +10,7 @@ use agent::env::{
 use control::KeyboardConfig;
 
 mod common;
-use common::{focus_sim_window, start_sim, take_display};
+use common::{focus_sim_window, rtrl, start_sim, take_display, text};
 
 fn live_config(address: &str) -> LiveConfig {
     LiveConfig {
@@ -184,4 +184,218 @@ fn trackmania_needs_a_demonstration_path_and_a_corrupt_one_is_named() {
     };
     let text = config.demonstration().unwrap_err().to_string();
     assert!(text.contains("map.path.json"), "{text}");
+}
+
+fn json_lines(stdout: &str) -> Vec<serde_json::Value> {
+    stdout
+        .lines()
+        .map(|line| serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}")))
+        .collect()
+}
+
+/// `[live]` for the `rtrl sim` window at `address` showing `track`.
+fn live_toml(address: &str, track: &str) -> String {
+    format!("[live]\ntelemetry = \"{address}\"\ntrack = \"{track}\"\ntelemetry_timeout = 5.0\n")
+}
+
+/// The run folder of an SAC policy trained in the synthetic env on the oval until it laps
+/// (small networks; the budget is what this takes with seed 1 on this project's machines).
+const OVAL_TRAINING: &str = "seed = 1
+[learner]
+hidden = [64, 64]
+batch_size = 64
+[train]
+steps = 8000
+start_steps = 1000
+eval_every = 1000
+eval_episodes = 1
+checkpoint_every = 4000
+final_eval_episodes = 1
+report_every = 1000
+";
+
+#[test]
+fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let training = dir.path().join("train.toml");
+    std::fs::write(&training, OVAL_TRAINING).unwrap();
+    let run = dir.path().join("oval");
+    let trained = rtrl(&[
+        "--config",
+        training.to_str().unwrap(),
+        "--device",
+        "cpu",
+        "train",
+        "--track",
+        "oval",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(trained.status.success(), "{}", text(&trained.stderr));
+    let stdout = text(&trained.stdout);
+    assert!(stdout.contains("1/1 laps of oval finished"), "{stdout}");
+
+    let (_sim, address) = start_sim(&["--track", "oval"]);
+    focus_sim_window();
+    let local = dir.path().join("live.toml");
+    std::fs::write(&local, live_toml(&address, "oval")).unwrap();
+    let driven = rtrl(&[
+        "--config",
+        local.to_str().unwrap(),
+        "--device",
+        "cpu",
+        "run",
+        "--live",
+        "--profile",
+        "sim",
+        "--policy",
+        run.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(driven.status.success(), "{}", text(&driven.stderr));
+    let printed = json_lines(&text(&driven.stdout));
+    let (lap, summary) = (&printed[0], &printed[1]);
+    eprintln!("lap {lap}\nsummary {summary}");
+    assert_eq!(lap["finished"], true, "the lap is finished live: {lap}");
+    let lap_time = lap["lap_time"].as_f64().unwrap();
+    let limit = summary["limit_lap_time"].as_f64().unwrap();
+    assert!(
+        lap_time > limit && lap_time < 3.0 * limit,
+        "lap {lap_time} s, limit {limit} s"
+    );
+    let timing = &summary["live_loop"];
+    assert_eq!(timing["timeouts"], 0, "{timing}");
+    let period = timing["mean_period_ms"].as_f64().unwrap();
+    assert!((period - 50.0).abs() < 1.0, "20 Hz: {timing}");
+    assert!(timing["steps"].as_u64().unwrap() as f64 > 0.9 * lap_time * 20.0);
+    assert!(timing["jitter_p99_ms"].as_f64().unwrap() < 10.0, "{timing}");
+}
+
+const LIVE_TRAINING: &str = "seed = 2
+[learner]
+hidden = [64, 64]
+batch_size = 64
+[train]
+steps = 500
+start_steps = 200
+checkpoint_every = 250
+report_every = 100
+[remote]
+publish_every = 50
+";
+
+#[test]
+fn a_short_live_training_run_checkpoints_and_its_samples_are_valid() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, address) = start_sim(&[]);
+    focus_sim_window();
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("live.toml");
+    std::fs::write(
+        &config,
+        format!("{LIVE_TRAINING}{}", live_toml(&address, "classic")),
+    )
+    .unwrap();
+    let run = dir.path().join("live-run");
+    let out = rtrl(&[
+        "--config",
+        config.to_str().unwrap(),
+        "--device",
+        "cpu",
+        "train",
+        "--live",
+        "--profile",
+        "sim",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    assert!(stdout.contains("rtrl train --live: SAC"), "{stdout}");
+    assert!(run.join("checkpoint/policy.safetensors").exists());
+    assert!(run.join("policy.safetensors").exists());
+
+    let live: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("live.json")).unwrap()).unwrap();
+    let timing = &live["live_loop"];
+    assert_eq!(timing["timeouts"], 0, "no time step timed out: {timing}");
+    assert!((timing["mean_period_ms"].as_f64().unwrap() - 50.0).abs() < 1.0);
+    assert!(live["worker"]["steps"].as_u64().unwrap() >= 500, "{live}");
+
+    // Every episode the trainer learnt from earned progress rewards: path points / 100, and
+    // 100 more for a finish; its length fits the steps driven.
+    let episodes = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
+    let episodes = json_lines(&episodes);
+    assert!(!episodes.is_empty());
+    let mut steps = 0;
+    for episode in &episodes {
+        let finish = if episode["finished"] == true {
+            100.0
+        } else {
+            0.0
+        };
+        let points = (episode["episode_return"].as_f64().unwrap() - finish) * 100.0;
+        assert!(
+            points > -1e-6 && (points - points.round()).abs() < 1e-6,
+            "{episode}"
+        );
+        steps += episode["length"].as_u64().unwrap();
+    }
+    assert!(steps <= live["worker"]["steps"].as_u64().unwrap());
+}
+
+#[test]
+fn bench_live_times_the_loop_on_the_sim_window_in_step_and_continuous_capture() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let out = rtrl(&[
+        "--device", "cpu", "bench", "--live", "--steps", "300", "--json",
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let lines = json_lines(&text(&out.stdout));
+    assert_eq!(lines.len(), 3, "{lines:?}");
+    for (line, (hz, capture)) in
+        lines
+            .iter()
+            .zip([(20.0, "step"), (50.0, "continuous"), (100.0, "continuous")])
+    {
+        eprintln!("{line}");
+        assert_eq!(
+            (
+                line["hz"].as_f64().unwrap(),
+                line["capture"].as_str().unwrap()
+            ),
+            (hz, capture)
+        );
+        assert_eq!(line["steps"], 300);
+        let (period, nominal) = (line["mean_period_ms"].as_f64().unwrap(), 1000.0 / hz);
+        assert!(period > 0.98 * nominal, "{line}");
+        assert!(
+            period < 1.02 * nominal || line["timeouts"].as_u64().unwrap() > 0,
+            "{line}"
+        );
+        for figure in [
+            "window_capture_ms",
+            "observation_ms",
+            "inference_ms",
+            "send_control_ms",
+        ] {
+            assert!(line[figure].as_f64().unwrap() > 0.0, "{figure}: {line}");
+        }
+        let (p50, p99) = (
+            line["observation_age_p50_ms"].as_f64().unwrap(),
+            line["observation_age_p99_ms"].as_f64().unwrap(),
+        );
+        assert!(0.0 < p50 && p50 <= p99, "{line}");
+        if capture == "continuous" {
+            // The newest capture of a loop a step long is at most about a step old.
+            assert!(p50 < 1.5 * nominal, "{line}");
+        }
+    }
 }

@@ -5,7 +5,9 @@ use std::io::Write;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
-use agent::env::{Env, EnvError, RealTimeConfig, RealTimeEnv, ScriptedLog, ScriptedWorld};
+use agent::env::{
+    CaptureTiming, Env, EnvError, RealTimeConfig, RealTimeEnv, ScriptedLog, ScriptedWorld,
+};
 
 static TIMING: Mutex<()> = Mutex::new(());
 
@@ -257,4 +259,120 @@ fn after_wait_the_clock_restarts_without_a_timeout() {
     env.step(&[2.0]).unwrap();
     assert_eq!(env.benchmarks().timeouts, 0);
     assert_eq!(log.lock().unwrap().waits, 1);
+}
+
+fn continuous(hz: f64, act_buf_len: usize, ep_max_length: usize) -> RealTimeConfig {
+    RealTimeConfig {
+        capture: CaptureTiming::Continuous,
+        act_buf_len,
+        ep_max_length,
+        ..RealTimeConfig::default().at_rate(hz)
+    }
+}
+
+#[test]
+fn continuous_capture_holds_the_period_when_a_capture_outlasts_the_step_and_measures_its_delay() {
+    let _one = one_at_a_time();
+    // Each observation takes 15 ms; the loop runs at 100 Hz (10 ms steps).
+    let slow = || {
+        ScriptedWorld::new(vec![-1.0])
+            .0
+            .with_observe_time(Duration::from_millis(15))
+    };
+    let stepped = RealTimeConfig {
+        ep_max_length: 100_000,
+        ..RealTimeConfig::default().at_rate(100.0)
+    };
+    let mut env = RealTimeEnv::new(slow(), stepped).unwrap();
+    env.reset(None).unwrap();
+    for k in 0..50 {
+        env.step(&[k as f32]).unwrap();
+    }
+    let step_mode_period = env.benchmarks().time_step.mean();
+    assert!(
+        step_mode_period > 0.012,
+        "step mode waits for each capture: {:.2} ms",
+        step_mode_period * 1e3
+    );
+
+    let mut env = RealTimeEnv::new(slow(), continuous(100.0, 4, 100_000)).unwrap();
+    let (first, _) = env.reset(None).unwrap();
+    let mut count = first.floats[0];
+    let mut fresh = 0;
+    for k in 0..200 {
+        let step = env.step(&[k as f32]).unwrap();
+        let now = step.observation.floats[0];
+        // Every capture's reward (1 each) arrives, none twice: a step earns what it skipped.
+        assert_eq!(step.reward, f64::from(now - count), "step {k}");
+        if now > count {
+            fresh += 1;
+        }
+        count = now;
+        let delays = step
+            .info
+            .delays
+            .expect("continuous capture measures delays");
+        assert!(
+            (1..=3).contains(&delays.omega),
+            "a 15 ms capture is 1 to 3 steps old at 100 Hz: {delays:?}"
+        );
+        assert_eq!((delays.alpha, delays.kappa), (1, 0));
+    }
+    let b = env.benchmarks();
+    let period = b.time_step.mean();
+    assert!(
+        (period - 0.01).abs() < 0.0002,
+        "the control loop keeps 100 Hz: {:.3} ms",
+        period * 1e3
+    );
+    assert_eq!(b.timeouts, 0);
+    assert!(
+        (120..=140).contains(&fresh),
+        "one new observation per 15 ms: {fresh} of 200 steps had one"
+    );
+    let age = b.observation_age(0.5);
+    assert!((0.015..0.035).contains(&age), "median age {age}");
+}
+
+#[test]
+fn continuous_capture_restarts_with_each_episode_and_stops_at_its_end() {
+    let _one = one_at_a_time();
+    let (interface, log) = scripted();
+    let mut env = RealTimeEnv::new(interface, continuous(50.0, 2, 20)).unwrap();
+    for episode in 0..3 {
+        let (first, _) = env.reset(None).unwrap();
+        assert_eq!(first.floats[0], 0.0, "episode {episode} starts afresh");
+        let mut total = 0.0;
+        let mut last = None;
+        for k in 0..20 {
+            let step = env.step(&[k as f32]).unwrap();
+            total += step.reward;
+            last = Some(step);
+        }
+        let last = last.unwrap();
+        assert!(last.truncated);
+        assert_eq!(total, f64::from(last.observation.floats[0]));
+        assert!(
+            (18.0..=21.0).contains(&total),
+            "a capture a step, from {:.0}% into the first: {total}",
+            0.8 * 100.0
+        );
+        assert!(matches!(env.step(&[0.0]), Err(EnvError::EpisodeOver)));
+    }
+    let b = env.benchmarks();
+    assert_eq!(b.timeouts, 0);
+    // Captures are timed to be done just before the step ends that take them.
+    assert!(
+        b.observation_age(0.5) < 0.005,
+        "a fast capture is a few ms old when taken: {}",
+        b.observation_age(0.5)
+    );
+    let captured = {
+        let log = log.lock().unwrap();
+        assert_eq!(log.waits, 3, "each truncation pauses the world");
+        log.captured.len()
+    };
+    // The stream is halted at each episode's end: nothing is captured past it.
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(captured, log.lock().unwrap().captured.len());
 }

@@ -3,7 +3,7 @@
 //! TrackMania and for the `rtrl sim` window, with the same code and a different profile.
 
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use capture::{CaptureMethod, Frame, WindowCapture};
@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use tracks::Track;
 
 use super::observation::{Observer, Pipeline};
-use super::realtime::{Observed, RealTimeInterface};
+use super::realtime::{Observed, RealTimeInterface, RunningStats};
 use super::sim::RacingSettings;
 use super::{ActionSpace, EnvError, Info, Observation, ObservationSpace};
 
@@ -52,6 +52,32 @@ impl LiveProfile {
             Self::Trackmania => 1.5,
         }
     }
+
+    /// What to check when the telemetry feed is silent at the start.
+    fn feed_hint(self) -> &'static str {
+        match self {
+            Self::Sim => "is `rtrl sim` running, with its telemetry on this address?",
+            Self::Trackmania => {
+                "is TrackMania running with OpenPlanet and the rtrl plugin loaded (F3 → \
+                 Developer → Load plugin → rtrl telemetry; its log says `waiting for a client \
+                 on 127.0.0.1:9000`), and is a map being driven (the feed is silent in menus)?"
+            }
+        }
+    }
+}
+
+impl std::str::FromStr for LiveProfile {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Self, String> {
+        match name {
+            "sim" => Ok(Self::Sim),
+            "trackmania" => Ok(Self::Trackmania),
+            other => Err(format!(
+                "no live profile {other:?}: sim (the rtrl sim window) or trackmania"
+            )),
+        }
+    }
 }
 
 /// What drives the game.
@@ -74,8 +100,11 @@ pub struct LiveConfig {
     /// The telemetry feed.
     pub telemetry: String,
     /// The map's demonstration path (`rtrl record` writes one). With the sim profile it may be
-    /// left out: the autopilot's lap of `track` is used.
+    /// left out: the autopilot's lap of `track` is used; with trackmania it defaults to the
+    /// `map`'s file, `tracks/paths/MAP.path.json`.
     pub path: Option<PathBuf>,
+    /// The TrackMania map driven (names its default path file).
+    pub map: Option<String>,
     /// The track the `rtrl sim` window shows (sim profile, for its demonstration).
     pub track: String,
     pub capture: CaptureMethod,
@@ -93,6 +122,7 @@ impl Default for LiveConfig {
             window: None,
             telemetry: "127.0.0.1:9000".into(),
             path: None,
+            map: None,
             track: "classic".into(),
             capture: CaptureMethod::Auto,
             controller: ControllerKind::Keyboard,
@@ -109,16 +139,34 @@ impl LiveConfig {
             .unwrap_or(self.profile.window_title())
     }
 
-    /// The reward's path: the configured file, or for the sim profile the autopilot's lap.
+    /// Where `rtrl record --map MAP` writes a map's path, and where the trackmania profile
+    /// looks for it.
+    pub fn map_path(map: &str) -> PathBuf {
+        PathBuf::from(format!("tracks/paths/{map}.path.json"))
+    }
+
+    /// The reward's path: the configured file, the map's, or for the sim profile the
+    /// autopilot's lap.
     pub fn demonstration(&self) -> Result<DemoPath, EnvError> {
-        match (&self.path, self.profile) {
-            (Some(path), _) => Ok(DemoPath::load(path)?),
-            (None, LiveProfile::Sim) => {
+        match (&self.path, &self.map, self.profile) {
+            (Some(path), _, _) => Ok(DemoPath::load(path)?),
+            (None, _, LiveProfile::Sim) => {
                 super::sim::demonstration(&Arc::new(Track::find(&self.track)?))
             }
-            (None, LiveProfile::Trackmania) => Err(EnvError::Setup(
-                "no demonstration path for the map: drive one lap with `rtrl record --out \
-                 MAP.path.json` and set `path` in [live]"
+            (None, Some(map), LiveProfile::Trackmania) => {
+                let path = Self::map_path(map);
+                if !path.exists() {
+                    return Err(EnvError::Setup(format!(
+                        "no demonstration path for map {map:?} at {}: drive one lap of it with \
+                         `rtrl record --map {map}` first",
+                        path.display()
+                    )));
+                }
+                Ok(DemoPath::load(&path)?)
+            }
+            (None, None, LiveProfile::Trackmania) => Err(EnvError::Setup(
+                "no demonstration path for the map: drive one lap with `rtrl record --map MAP` \
+                 and set `map = \"MAP\"` (or `path`) in [live]"
                     .into(),
             )),
         }
@@ -142,15 +190,35 @@ fn controller(
     }
 }
 
-/// A live game as a [`RealTimeInterface`].
+/// A live game as a [`RealTimeInterface`]: the controls and the sight are locked apart, so
+/// a control never waits for a capture.
 pub struct LiveRacing {
-    window: WindowCapture,
-    controller: Box<dyn Controller + Send>,
+    controller: Mutex<Box<dyn Controller + Send>>,
+    sight: Mutex<Sight>,
     telemetry: TelemetryClient,
-    reward: ProgressReward,
-    observer: Observer,
     telemetry_timeout: Duration,
     start_wait: Duration,
+}
+
+/// What observing needs: the window, the observation builder, the reward and their timings.
+struct Sight {
+    window: WindowCapture,
+    observer: Observer,
+    reward: ProgressReward,
+    timings: ObserveTimings,
+}
+
+/// How long the parts of an observation take, seconds.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ObserveTimings {
+    /// Grabbing the window's pixels.
+    pub capture: RunningStats,
+    /// The lidar (or the image stack) and the rest of the observation.
+    pub observation: RunningStats,
+}
+
+fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
+    mutex.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl LiveRacing {
@@ -165,7 +233,12 @@ impl LiveRacing {
         let window = WindowCapture::open(config.window_title(), Some(size), config.capture)?;
         let telemetry_timeout = Duration::from_secs_f64(config.telemetry_timeout.max(0.1));
         let telemetry = TelemetryClient::connect(&config.telemetry)?;
-        telemetry.wait_newer(0, telemetry_timeout)?;
+        if let Err(error) = telemetry.wait_newer(0, telemetry_timeout) {
+            return Err(EnvError::Setup(format!(
+                "{error}; {}",
+                config.profile.feed_hint()
+            )));
+        }
         let path = config.demonstration()?;
         let observer = Observer::new(
             settings.pipeline,
@@ -175,11 +248,14 @@ impl LiveRacing {
             size.1 as usize,
         )?;
         Ok(Self {
-            window,
-            controller: controller(config.controller, keyboard)?,
+            controller: Mutex::new(controller(config.controller, keyboard)?),
+            sight: Mutex::new(Sight {
+                window,
+                observer,
+                reward: ProgressReward::new(&path, settings.reward.clone()),
+                timings: ObserveTimings::default(),
+            }),
             telemetry,
-            reward: ProgressReward::new(&path, settings.reward.clone()),
-            observer,
             telemetry_timeout,
             start_wait: Duration::from_secs_f64(
                 config.start_wait.unwrap_or(config.profile.start_wait()),
@@ -222,15 +298,23 @@ impl LiveRacing {
         }
     }
 
-    fn capture(&mut self) -> Result<(Frame, Received), EnvError> {
-        let frame = self.window.capture()?;
+    /// The window's pixels and the newest telemetry.
+    fn capture(&self, sight: &mut Sight) -> Result<(Frame, Received), EnvError> {
+        let began = Instant::now();
+        let frame = sight.window.capture()?;
+        sight.timings.capture.push(began.elapsed().as_secs_f64());
         Ok((frame, self.fresh_telemetry()?))
+    }
+
+    /// How long capturing and building observations took so far.
+    pub fn timings(&self) -> ObserveTimings {
+        lock(&self.sight).timings
     }
 }
 
 impl RealTimeInterface for LiveRacing {
     fn observation_space(&self) -> ObservationSpace {
-        self.observer.space()
+        lock(&self.sight).observer.space()
     }
 
     fn action_space(&self) -> ActionSpace {
@@ -241,35 +325,44 @@ impl RealTimeInterface for LiveRacing {
         vec![0.0; 3]
     }
 
-    fn send_control(&mut self, action: &[f32]) -> Result<(), EnvError> {
-        Ok(self
-            .controller
-            .apply(Action::new(action[0], action[1], action[2]))?)
+    fn send_control(&self, action: &[f32]) -> Result<(), EnvError> {
+        Ok(lock(&self.controller).apply(Action::new(action[0], action[1], action[2]))?)
     }
 
-    fn reset(&mut self, _seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
-        self.controller.release_all()?;
-        let respawned = Instant::now();
-        self.controller.respawn()?;
+    fn reset(&self, _seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
+        let respawned = {
+            let mut controller = lock(&self.controller);
+            controller.release_all()?;
+            let respawned = Instant::now();
+            controller.respawn()?;
+            respawned
+        };
         self.wait_for_start(respawned)?;
         std::thread::sleep(self.start_wait);
-        self.reward.reset();
-        let (frame, received) = self.capture()?;
-        let observation = self.observer.reset(&frame, &received.telemetry)?;
+        let mut sight = lock(&self.sight);
+        sight.reward.reset();
+        let (frame, received) = self.capture(&mut sight)?;
+        let observation = sight.observer.reset(&frame, &received.telemetry)?;
         let info = Info {
-            path_index: Some(self.reward.index()),
+            path_index: Some(sight.reward.index()),
             position: Some(received.telemetry.position()),
             ..Info::default()
         };
         Ok((observation, info))
     }
 
-    fn observe(&mut self) -> Result<Observed, EnvError> {
-        let (frame, received) = self.capture()?;
+    fn observe(&self) -> Result<Observed, EnvError> {
+        let mut sight = lock(&self.sight);
+        let (frame, received) = self.capture(&mut sight)?;
         let telemetry = received.telemetry;
-        let observation = self.observer.observe(&frame, &telemetry)?;
+        let began = Instant::now();
+        let observation = sight.observer.observe(&frame, &telemetry)?;
+        sight
+            .timings
+            .observation
+            .push(began.elapsed().as_secs_f64());
         let position = telemetry.position();
-        let reward = self.reward.step(position, telemetry.is_finished());
+        let reward = sight.reward.step(position, telemetry.is_finished());
         let lap_time = telemetry
             .is_finished()
             .then(|| received.game_time_ms.map(|ms| f64::from(ms) / 1000.0))
@@ -288,7 +381,7 @@ impl RealTimeInterface for LiveRacing {
         })
     }
 
-    fn wait(&mut self) -> Result<(), EnvError> {
-        Ok(self.controller.release_all()?)
+    fn wait(&self) -> Result<(), EnvError> {
+        Ok(lock(&self.controller).release_all()?)
     }
 }

@@ -14,10 +14,12 @@ pub mod sim;
 use std::fmt;
 
 pub use delayed::{DelayConfig, DelayLaw, DelayedEnv};
-pub use live::{LiveConfig, LiveProfile, LiveRacing};
+pub use live::{LiveConfig, LiveProfile, LiveRacing, ObserveTimings};
 pub use observation::{ActionBuffer, Pipeline, follow_the_gap};
 pub use pendulum::Pendulum;
-pub use realtime::{Benchmarks, RealTimeConfig, RealTimeEnv, RealTimeInterface};
+pub use realtime::{
+    Benchmarks, CaptureTiming, LoopReport, RealTimeConfig, RealTimeEnv, RealTimeInterface,
+};
 pub use scripted::{ScriptedLog, ScriptedWorld};
 pub use sim::{SimConfig, SimEnv};
 

@@ -3,7 +3,7 @@
 //! the timing tests.
 
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use super::realtime::{Observed, RealTimeInterface};
 use super::{ActionSpace, EnvError, Info, Observation, ObservationSpace};
@@ -19,11 +19,13 @@ pub struct ScriptedLog {
     pub waits: usize,
 }
 
-/// Observation: how many observations it has taken this episode. Reward: 1 a step.
+/// Observation: how many observations it has taken this episode. Reward: 1 an observation.
 pub struct ScriptedWorld {
     default_action: Vec<f32>,
     log: Arc<Mutex<ScriptedLog>>,
-    count: f32,
+    count: Mutex<f32>,
+    /// How long an observation takes (a slow capture).
+    observe_time: Duration,
 }
 
 impl ScriptedWorld {
@@ -33,18 +35,28 @@ impl ScriptedWorld {
         let world = Self {
             default_action,
             log: log.clone(),
-            count: 0.0,
+            count: Mutex::new(0.0),
+            observe_time: Duration::ZERO,
         };
         (world, log)
+    }
+
+    /// The same world with observations that take `observe_time` (spent before the capture
+    /// is logged, as a capture that returns what it saw when it began would be).
+    pub fn with_observe_time(self, observe_time: Duration) -> Self {
+        Self {
+            observe_time,
+            ..self
+        }
     }
 
     fn log(&self) -> MutexGuard<'_, ScriptedLog> {
         self.log.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    fn observation(&self) -> Observation {
+    fn observation(count: f32) -> Observation {
         Observation {
-            floats: vec![self.count],
+            floats: vec![count],
             images: None,
         }
     }
@@ -65,28 +77,31 @@ impl RealTimeInterface for ScriptedWorld {
         self.default_action.clone()
     }
 
-    fn send_control(&mut self, action: &[f32]) -> Result<(), EnvError> {
+    fn send_control(&self, action: &[f32]) -> Result<(), EnvError> {
         self.log().sent.push((Instant::now(), action.to_vec()));
         Ok(())
     }
 
-    fn reset(&mut self, _seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
-        self.count = 0.0;
-        Ok((self.observation(), Info::default()))
+    fn reset(&self, _seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
+        *self.count.lock().unwrap_or_else(|e| e.into_inner()) = 0.0;
+        Ok((Self::observation(0.0), Info::default()))
     }
 
-    fn observe(&mut self) -> Result<Observed, EnvError> {
-        self.log().captured.push(Instant::now());
-        self.count += 1.0;
+    fn observe(&self) -> Result<Observed, EnvError> {
+        let began = Instant::now();
+        std::thread::sleep(self.observe_time);
+        self.log().captured.push(began);
+        let mut count = self.count.lock().unwrap_or_else(|e| e.into_inner());
+        *count += 1.0;
         Ok(Observed {
-            observation: self.observation(),
+            observation: Self::observation(*count),
             reward: 1.0,
             terminated: false,
             info: Info::default(),
         })
     }
 
-    fn wait(&mut self) -> Result<(), EnvError> {
+    fn wait(&self) -> Result<(), EnvError> {
         self.log().waits += 1;
         Ok(())
     }

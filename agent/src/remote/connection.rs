@@ -278,6 +278,15 @@ impl Backoff {
 
 /// A self-signed certificate for a private set-up, valid for `hosts` (names or addresses)
 /// besides `localhost` and `127.0.0.1`; and a random token. PEM certificate, PEM key, token.
+/// 32 random hex digits from the system's generator: a token.
+pub fn new_token() -> String {
+    use rand::RngExt;
+    let mut rng = rand::rng();
+    (0..32)
+        .map(|_| char::from(b"0123456789abcdef"[rng.random_range(0..16)]))
+        .collect()
+}
+
 pub fn generate_certificate(hosts: &[String]) -> Result<(String, String, String), RemoteError> {
     let mut names = vec!["localhost".to_string(), "127.0.0.1".to_string()];
     names.extend(
@@ -296,17 +305,10 @@ pub fn generate_certificate(hosts: &[String]) -> Result<(String, String, String)
     }
     let certified = rcgen::generate_simple_self_signed(names)
         .map_err(|e| RemoteError::Setup(format!("generating the certificate: {e}")))?;
-    let token: String = {
-        use rand::RngExt;
-        let mut rng = rand::rng();
-        (0..32)
-            .map(|_| char::from(b"0123456789abcdef"[rng.random_range(0..16)]))
-            .collect()
-    };
     Ok((
         certified.cert.pem(),
         certified.signing_key.serialize_pem(),
-        token,
+        new_token(),
     ))
 }
 

@@ -22,7 +22,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-pub use connection::{Credentials, Transport, generate_certificate};
+pub use connection::{Credentials, Transport, generate_certificate, new_token};
 pub use relay::{Relay, RelayHandle};
 pub use samples::{SampleDecoder, SampleEncoder};
 pub use trainer::RemoteTrainer;

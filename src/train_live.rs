@@ -1,0 +1,146 @@
+//! `rtrl train --live`: training against the live game in real time. The pieces of remote
+//! training in one process: a relay on loopback, the trainer on a thread of its own (updates
+//! never stall the control loop), and a worker driving the live window on this thread.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use agent::env::{Env, LiveRacing, LoopReport, RealTimeEnv};
+use agent::learn::checkpoint::write_atomically;
+use agent::learn::{Counters, POLICY_FILE};
+use agent::remote::trainer::TrainerSettings;
+use agent::remote::{
+    Credentials, RelayHandle, RemoteTrainer, Transport, WorkerEvent, WorkerReport, WorkerSettings,
+    new_token, worker,
+};
+use anyhow::Context;
+use serde::Serialize;
+
+use crate::config::Config;
+use crate::remote::{run_trainer, start_learning};
+use crate::train::algorithm_name;
+
+/// The run's `live.json`: how the loop kept time and what the worker drove.
+pub const LIVE_FILE: &str = "live.json";
+
+#[derive(Serialize)]
+struct LiveRun<'a> {
+    live_loop: &'a LoopReport,
+    worker: &'a WorkerReport,
+    window_capture_ms: f64,
+    observation_ms: f64,
+}
+
+pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()> {
+    let racing = config.racing();
+    let interface = LiveRacing::connect(&config.live, &racing, &config.keyboard)?;
+    let mut env = RealTimeEnv::new(interface, racing.timing.clone())?;
+    let (space, action_dim) = (env.observation_space(), env.action_space().dim);
+    // One libtorch thread: the control loop's inference and the updates share the cores.
+    tch::set_num_threads(1);
+    let credentials = Credentials {
+        token: new_token(),
+        transport: Transport::Insecure,
+    };
+    let relay = RelayHandle::start("127.0.0.1:0", &credentials, &config.remote)?;
+    let address = relay.address.to_string();
+    let stop = Arc::new(AtomicBool::new(false));
+    let handler = stop.clone();
+    ctrlc::set_handler(move || handler.store(true, Ordering::Relaxed))
+        .context("installing the Ctrl-C handler")?;
+
+    let device = config.device.resolve().context("choosing the device")?;
+    println!(
+        "rtrl train --live: {} on the {:?} window (observation: {space}), {} steps at {:.0} Hz \
+         on {device:?}, run folder {}",
+        algorithm_name(config.learner.algorithm),
+        config.live.window_title(),
+        config.train.steps,
+        1.0 / racing.timing.time_step,
+        dir.display()
+    );
+    let settings = TrainerSettings {
+        name: "trainer".into(),
+        relay: address.clone(),
+        credentials: credentials.clone(),
+        config: config.remote.clone(),
+        seed: config.seed,
+    };
+    let trainer = {
+        let (stop, dir, config) = (stop.clone(), dir.to_owned(), config.clone());
+        std::thread::Builder::new()
+            .name("rtrl-trainer".into())
+            .spawn(move || {
+                let learnt = (|| -> anyhow::Result<Counters> {
+                    let (learning, _) = start_learning(&config, &dir, resume, &space, action_dim)?;
+                    let mut trainer = RemoteTrainer::new(learning, settings);
+                    run_trainer(&mut trainer, &stop, &dir)?;
+                    Ok(trainer.learning().counters().clone())
+                })();
+                // Done (or failed): the worker stops driving.
+                stop.store(true, Ordering::Relaxed);
+                learnt
+            })
+            .context("starting the trainer thread")?
+    };
+    let settings = WorkerSettings {
+        name: "live".into(),
+        relay: address,
+        credentials,
+        config: config.remote.clone(),
+        seed: config.seed,
+        max_rate: None,
+        episodes: None,
+        verify_samples: cfg!(debug_assertions),
+        device,
+    };
+    let driven = worker::run(&mut env, &settings, &stop, |event| {
+        if let WorkerEvent::Dropped { steps, total } = event {
+            tracing::warn!(
+                steps,
+                total,
+                "the trainer is behind: dropped the oldest samples"
+            );
+        }
+    });
+    stop.store(true, Ordering::Relaxed);
+    let counters = trainer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the trainer thread panicked"))??;
+    let report = driven?;
+    drop(relay);
+
+    let live_loop = env.benchmarks().report();
+    let timings = env.interface().timings();
+    let live = LiveRun {
+        live_loop: &live_loop,
+        worker: &report,
+        window_capture_ms: timings.capture.mean() * 1e3,
+        observation_ms: timings.observation.mean() * 1e3,
+    };
+    write_atomically(
+        &dir.join(LIVE_FILE),
+        serde_json::to_string_pretty(&live)?.as_bytes(),
+    )?;
+    println!("live loop: {}", live_loop.line());
+    println!(
+        "{} episodes, {} steps driven; {} samples learnt, {} updates in {:.1} min. Policy: {} \
+         (drive it: rtrl run --live --policy {})",
+        report.episodes,
+        report.steps,
+        counters.env_steps,
+        counters.updates,
+        counters.wall_seconds / 60.0,
+        dir.join(POLICY_FILE).display(),
+        dir.display()
+    );
+    if live_loop.timeouts > 0 {
+        tracing::warn!(
+            timeouts = live_loop.timeouts,
+            "time steps timed out: the machine could not keep the rate (see the README's \
+             TrackMania guide, \"time-step timeouts\")"
+        );
+    }
+    Ok(())
+}
