@@ -222,6 +222,24 @@ fn bench_remote_prints_samples_per_second_and_broadcast_latency_for_lidar_and_im
 }
 
 #[test]
+fn record_from_the_feed_needs_a_map_or_a_file_and_live_needs_a_known_profile() {
+    let out = rtrl(&["record", "--telemetry", "127.0.0.1:1"]);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("--map NAME"),
+        "{}",
+        text(&out.stderr)
+    );
+    let out = rtrl(&["run", "--policy", "p", "--live", "--profile", "gta"]);
+    assert!(!out.status.success());
+    let stderr = text(&out.stderr);
+    assert!(
+        stderr.contains("sim") && stderr.contains("trackmania"),
+        "{stderr}"
+    );
+}
+
+#[test]
 fn bench_without_a_subject_says_what_it_can_time() {
     let out = rtrl(&["bench"]);
     assert!(!out.status.success());

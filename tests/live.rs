@@ -10,7 +10,7 @@ use agent::env::{
 use control::KeyboardConfig;
 
 mod common;
-use common::{focus_sim_window, rtrl, start_sim, take_display, text};
+use common::{focus_sim_window, rtrl, rtrl_on_cpu, start_sim, take_display, text};
 
 fn live_config(address: &str) -> LiveConfig {
     LiveConfig {
@@ -184,6 +184,18 @@ fn trackmania_needs_a_demonstration_path_and_a_corrupt_one_is_named() {
     };
     let text = config.demonstration().unwrap_err().to_string();
     assert!(text.contains("map.path.json"), "{text}");
+    // A map's path is looked for where `rtrl record --map` writes it.
+    let config = LiveConfig {
+        path: None,
+        map: Some("no-such-map".into()),
+        ..config
+    };
+    let text = config.demonstration().unwrap_err().to_string();
+    assert!(
+        text.contains("tracks/paths/no-such-map.path.json")
+            && text.contains("rtrl record --map no-such-map"),
+        "{text}"
+    );
 }
 
 fn json_lines(stdout: &str) -> Vec<serde_json::Value> {
@@ -223,17 +235,10 @@ fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
     let training = dir.path().join("train.toml");
     std::fs::write(&training, OVAL_TRAINING).unwrap();
     let run = dir.path().join("oval");
-    let trained = rtrl(&[
-        "--config",
-        training.to_str().unwrap(),
-        "--device",
-        "cpu",
-        "train",
-        "--track",
-        "oval",
-        "--out",
-        run.to_str().unwrap(),
-    ]);
+    let trained = rtrl_on_cpu(
+        &training,
+        &["train", "--track", "oval", "--out", run.to_str().unwrap()],
+    );
     assert!(trained.status.success(), "{}", text(&trained.stderr));
     let stdout = text(&trained.stdout);
     assert!(stdout.contains("1/1 laps of oval finished"), "{stdout}");
@@ -242,19 +247,18 @@ fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
     focus_sim_window();
     let local = dir.path().join("live.toml");
     std::fs::write(&local, live_toml(&address, "oval")).unwrap();
-    let driven = rtrl(&[
-        "--config",
-        local.to_str().unwrap(),
-        "--device",
-        "cpu",
-        "run",
-        "--live",
-        "--profile",
-        "sim",
-        "--policy",
-        run.to_str().unwrap(),
-        "--json",
-    ]);
+    let driven = rtrl_on_cpu(
+        &local,
+        &[
+            "run",
+            "--live",
+            "--profile",
+            "sim",
+            "--policy",
+            run.to_str().unwrap(),
+            "--json",
+        ],
+    );
     assert!(driven.status.success(), "{}", text(&driven.stderr));
     let printed = json_lines(&text(&driven.stdout));
     let (lap, summary) = (&printed[0], &printed[1]);
@@ -302,18 +306,17 @@ fn a_short_live_training_run_checkpoints_and_its_samples_are_valid() {
     )
     .unwrap();
     let run = dir.path().join("live-run");
-    let out = rtrl(&[
-        "--config",
-        config.to_str().unwrap(),
-        "--device",
-        "cpu",
-        "train",
-        "--live",
-        "--profile",
-        "sim",
-        "--out",
-        run.to_str().unwrap(),
-    ]);
+    let out = rtrl_on_cpu(
+        &config,
+        &[
+            "train",
+            "--live",
+            "--profile",
+            "sim",
+            "--out",
+            run.to_str().unwrap(),
+        ],
+    );
     assert!(out.status.success(), "{}", text(&out.stderr));
     let stdout = text(&out.stdout);
     assert!(stdout.contains("rtrl train --live: SAC"), "{stdout}");

@@ -5,7 +5,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{rtrl, text};
+use common::{rtrl, rtrl_on_cpu, text};
 
 fn lines(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
@@ -159,15 +159,7 @@ fn a_recorded_autopilot_lap_prefills_the_memory_of_a_new_run() {
     .replace("start_steps = 500", "start_steps = 100");
     std::fs::write(&config, settings).unwrap();
     let run = dir.path().join("run");
-    let out = rtrl(&[
-        "--config",
-        config.to_str().unwrap(),
-        "--device",
-        "cpu",
-        "train",
-        "--out",
-        run.to_str().unwrap(),
-    ]);
+    let out = rtrl_on_cpu(&config, &["train", "--out", run.to_str().unwrap()]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let stdout = text(&out.stdout);
     assert!(

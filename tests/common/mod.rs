@@ -15,6 +15,16 @@ pub fn rtrl(args: &[&str]) -> Output {
         .expect("run the rtrl binary")
 }
 
+/// Runs `rtrl --config CONFIG --device cpu ARGS` to its end.
+pub fn rtrl_on_cpu(config: &std::path::Path, args: &[&str]) -> Output {
+    let config = config.to_str().expect("a UTF-8 path");
+    let all: Vec<&str> = ["--config", config, "--device", "cpu"]
+        .into_iter()
+        .chain(args.iter().copied())
+        .collect();
+    rtrl(&all)
+}
+
 pub fn text(bytes: &[u8]) -> String {
     String::from_utf8_lossy(bytes).into_owned()
 }
