@@ -278,10 +278,14 @@ fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
     assert!(timing["jitter_p99_ms"].as_f64().unwrap() < 10.0, "{timing}");
 }
 
+/// DCAC, with the delays measured by the high-rate mode's capture at 20 Hz.
 const LIVE_TRAINING: &str = "seed = 2
 [learner]
+algorithm = \"dcac\"
 hidden = [64, 64]
 batch_size = 64
+[real_time]
+capture = \"continuous\"
 [train]
 steps = 500
 start_steps = 200
@@ -319,7 +323,7 @@ fn a_short_live_training_run_checkpoints_and_its_samples_are_valid() {
     );
     assert!(out.status.success(), "{}", text(&out.stderr));
     let stdout = text(&out.stdout);
-    assert!(stdout.contains("rtrl train --live: SAC"), "{stdout}");
+    assert!(stdout.contains("rtrl train --live: DCAC"), "{stdout}");
     assert!(run.join("checkpoint/policy.safetensors").exists());
     assert!(run.join("policy.safetensors").exists());
 
@@ -329,6 +333,19 @@ fn a_short_live_training_run_checkpoints_and_its_samples_are_valid() {
     assert_eq!(timing["timeouts"], 0, "no time step timed out: {timing}");
     assert!((timing["mean_period_ms"].as_f64().unwrap() - 50.0).abs() < 1.0);
     assert!(live["worker"]["steps"].as_u64().unwrap() >= 500, "{live}");
+    // Every step reported its measured ω, within the action buffer (2 actions: ω ≤ 1), most
+    // of them a fresh observation.
+    let omega: Vec<u64> = timing["omega_counts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n.as_u64().unwrap())
+        .collect();
+    assert!(
+        omega.len() <= 2 && omega.iter().sum::<u64>() >= 500,
+        "{timing}"
+    );
+    assert!(omega[0] > omega.iter().skip(1).sum::<u64>(), "{timing}");
 
     // Every episode the trainer learnt from earned progress rewards: path points / 100, and
     // 100 more for a finish; its length fits the steps driven.

@@ -219,6 +219,8 @@ pub struct Benchmarks {
     /// Steps whose measured ω was beyond what the action buffer covers (continuous capture;
     /// reported as the largest ω it covers, `act_buf_len` − 1).
     pub uncovered_delays: u64,
+    /// Continuous capture: how many steps reported each ω (index; capped, as reported).
+    pub omega_counts: Vec<u64>,
     /// How old each step's observation was when the step returned it.
     observation_age: VecDeque<f64>,
 }
@@ -250,6 +252,7 @@ impl Benchmarks {
             timeouts: self.timeouts,
             timeouts_per_1000: self.timeouts as f64 * 1000.0 / steps as f64,
             uncovered_delays: self.uncovered_delays,
+            omega_counts: self.omega_counts.clone(),
             observe_ms: ms(self.observe.mean()),
             send_control_ms: ms(self.send_control.mean()),
             inference_ms: ms(self.inference.mean()),
@@ -273,6 +276,10 @@ pub struct LoopReport {
     pub timeouts: u64,
     pub timeouts_per_1000: f64,
     pub uncovered_delays: u64,
+    /// Continuous capture: steps that reported ω = 0, 1, … `act_buf_len − 1` (empty in step
+    /// mode).
+    #[serde(default)]
+    pub omega_counts: Vec<u64>,
     /// Mean durations: capturing and building an observation, sending a control, the caller's
     /// time between steps (inference), and `step` blocking.
     pub observe_ms: f64,
@@ -284,10 +291,15 @@ pub struct LoopReport {
 impl LoopReport {
     /// One line for a person.
     pub fn line(&self) -> String {
+        let omega = if self.omega_counts.is_empty() {
+            String::new()
+        } else {
+            format!(", steps with ω = 0, 1, …: {:?}", self.omega_counts)
+        };
         format!(
             "{} steps, period {:.3} ± {:.3} ms, start jitter p99 {:.3} ms, observation age p50 \
-             {:.1} / p99 {:.1} ms, {} timeouts; observe {:.2} ms, inference {:.2} ms, control \
-             {:.3} ms",
+             {:.1} / p99 {:.1} ms, {} timeouts{omega}; observe {:.2} ms, inference {:.2} ms, \
+             control {:.3} ms",
             self.steps,
             self.mean_period_ms,
             self.period_std_ms,
@@ -680,8 +692,14 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
         if omega > covered {
             self.benchmarks.uncovered_delays += 1;
         }
+        let reported = omega.min(covered);
+        let counts = &mut self.benchmarks.omega_counts;
+        if counts.len() <= reported {
+            counts.resize(reported + 1, 0);
+        }
+        counts[reported] += 1;
         Delays {
-            omega: omega.min(covered),
+            omega: reported,
             alpha: 1,
             kappa: 0,
         }
