@@ -361,6 +361,13 @@ fn continuous_capture_restarts_with_each_episode_and_stops_at_its_end() {
     }
     let b = env.benchmarks();
     assert_eq!(b.timeouts, 0);
+    eprintln!(
+        "ages p10 {} p50 {} p90 {} omega {:?}",
+        b.observation_age(0.1),
+        b.observation_age(0.5),
+        b.observation_age(0.9),
+        b.omega_counts
+    );
     // Captures are timed to be done just before the step ends that take them.
     assert!(
         b.observation_age(0.5) < 0.005,

@@ -162,6 +162,13 @@ pub fn sleep_until(deadline: Instant) {
     }
 }
 
+/// Sleeps until about `deadline` without spinning (late by the system's wake-up latency).
+fn sleep_plainly_until(deadline: Instant) {
+    if let Some(left) = deadline.checked_duration_since(Instant::now()) {
+        std::thread::sleep(left);
+    }
+}
+
 /// Mean and standard deviation of a series of durations (Welford's online algorithm).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct RunningStats {
@@ -360,6 +367,11 @@ struct Capture {
     observe: Duration,
 }
 
+/// What a continuous capture leaves between its expected end and the step's end: it waits with
+/// a plain sleep (which overshoots by up to a millisecond on a busy machine), never spinning
+/// beside the control thread's spin at the step end.
+const STREAM_MARGIN: Duration = Duration::from_micros(1500);
+
 /// Continuous capture's schedule: captures timed to finish just before the control steps end.
 struct Stream {
     /// The next capture.
@@ -374,15 +386,16 @@ struct Stream {
 
 impl Stream {
     /// After a capture that took `took`, finished at `now`: the next, started early enough
-    /// (mean + 3 deviations + 0.5 ms) to be done before the next step end it can make, or at
-    /// once when captures are slower than steps.
+    /// (mean + 3 deviations + [`STREAM_MARGIN`]) to be done before the next step end it can
+    /// make, or at once when captures are slower than steps.
     fn schedule_next(&mut self, took: Duration, now: Instant) {
         const SMOOTHING: f64 = 0.1;
         let took = took.as_secs_f64();
         self.observe_deviation +=
             SMOOTHING * ((took - self.observe_mean).abs() - self.observe_deviation);
         self.observe_mean += SMOOTHING * (took - self.observe_mean);
-        let lead = Duration::from_secs_f64(self.observe_mean + 3.0 * self.observe_deviation + 5e-4);
+        let lead = Duration::from_secs_f64(self.observe_mean + 3.0 * self.observe_deviation)
+            + STREAM_MARGIN;
         if lead >= self.period {
             self.at = now;
             return;
@@ -431,7 +444,7 @@ fn capture_loop<I: RealTimeInterface>(
                     observe_mean,
                     observe_deviation,
                 });
-                sleep_until(first);
+                sleep_plainly_until(first);
             }
             Some(CaptureCommand::Halt) => {
                 stream = None;
@@ -440,7 +453,7 @@ fn capture_loop<I: RealTimeInterface>(
                 }
                 continue;
             }
-            None => sleep_until(stream.as_ref().expect("streaming").at),
+            None => sleep_plainly_until(stream.as_ref().expect("streaming").at),
         }
         let captured = Instant::now();
         let observed = interface.observe();
