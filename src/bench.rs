@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 use agent::env::sim::RacingSettings;
 use agent::env::{
     CaptureTiming, Delays, Env, EnvError, ImageShape, LiveConfig, LiveRacing, LoopReport,
-    Observation, ObservationSpace, Pipeline, RealTimeConfig, RealTimeEnv, RealTimeInterface,
-    ScriptedWorld, SimEnv, follow_the_gap,
+    Observation, ObservationSpace, ObserveReport, Pipeline, RealTimeConfig, RealTimeEnv,
+    RealTimeInterface, ScriptedWorld, SimEnv, follow_the_gap,
 };
 use agent::learn::{
     Algorithm, InputShape, Learner, LearnerConfig, ReplayMemory, Transition, build_learner,
@@ -141,11 +141,7 @@ fn bench_live(config: &Config, args: &BenchArgs, stop: &AtomicBool) -> anyhow::R
         )
         .map_err(anyhow::Error::msg)?;
         drive(&mut env, args, &timing, Some(&*learner), stop)?;
-        let observe = env.interface().timings();
-        let parts = ObservePartsMs {
-            window_capture_ms: observe.capture.mean() * 1e3,
-            observation_ms: observe.observation.mean() * 1e3,
-        };
+        let parts = env.interface().timings().report();
         report(
             args,
             "live sim",
@@ -155,14 +151,6 @@ fn bench_live(config: &Config, args: &BenchArgs, stop: &AtomicBool) -> anyhow::R
         );
     }
     Ok(())
-}
-
-/// The parts of a live observation, mean milliseconds.
-#[derive(Clone, Copy, Debug, serde::Serialize)]
-struct ObservePartsMs {
-    window_capture_ms: f64,
-    /// The lidar (or image stack) and the rest of the observation.
-    observation_ms: f64,
 }
 
 /// Connects to the sim window, giving the window manager up to 5 s to show it.
@@ -232,7 +220,7 @@ fn report(
     world: &str,
     timing: &RealTimeConfig,
     figures: LoopReport,
-    parts: Option<ObservePartsMs>,
+    parts: Option<ObserveReport>,
 ) {
     let hz = 1.0 / timing.time_step;
     if args.json {

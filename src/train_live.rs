@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use agent::env::{Env, LiveRacing, LoopReport, RealTimeEnv};
+use agent::env::{Env, LiveRacing, LoopReport, ObserveReport, RealTimeEnv};
 use agent::learn::checkpoint::write_atomically;
 use agent::learn::{Counters, POLICY_FILE};
 use agent::remote::trainer::TrainerSettings;
@@ -28,8 +28,8 @@ pub const LIVE_FILE: &str = "live.json";
 struct LiveRun<'a> {
     live_loop: &'a LoopReport,
     worker: &'a WorkerReport,
-    window_capture_ms: f64,
-    observation_ms: f64,
+    #[serde(flatten)]
+    observe: ObserveReport,
 }
 
 pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()> {
@@ -112,12 +112,10 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
     drop(relay);
 
     let live_loop = env.benchmarks().report();
-    let timings = env.interface().timings();
     let live = LiveRun {
         live_loop: &live_loop,
         worker: &report,
-        window_capture_ms: timings.capture.mean() * 1e3,
-        observation_ms: timings.observation.mean() * 1e3,
+        observe: env.interface().timings().report(),
     };
     write_atomically(
         &dir.join(LIVE_FILE),

@@ -217,6 +217,24 @@ pub struct ObserveTimings {
     pub observation: RunningStats,
 }
 
+impl ObserveTimings {
+    /// The mean of each part, in milliseconds.
+    pub fn report(&self) -> ObserveReport {
+        ObserveReport {
+            window_capture_ms: self.capture.mean() * 1e3,
+            observation_ms: self.observation.mean() * 1e3,
+        }
+    }
+}
+
+/// [`ObserveTimings`] summed up (`rtrl bench --live`, a live run's `live.json`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ObserveReport {
+    pub window_capture_ms: f64,
+    /// The lidar (or the image stack) and the rest of the observation.
+    pub observation_ms: f64,
+}
+
 fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
     mutex.lock().unwrap_or_else(|e| e.into_inner())
 }

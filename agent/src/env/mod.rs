@@ -14,7 +14,7 @@ pub mod sim;
 use std::fmt;
 
 pub use delayed::{DelayConfig, DelayLaw, DelayedEnv};
-pub use live::{LiveConfig, LiveProfile, LiveRacing, ObserveTimings};
+pub use live::{LiveConfig, LiveProfile, LiveRacing, ObserveReport, ObserveTimings};
 pub use observation::{ActionBuffer, Pipeline, follow_the_gap};
 pub use pendulum::Pendulum;
 pub use realtime::{
