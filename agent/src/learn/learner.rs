@@ -360,6 +360,13 @@ impl Policy {
         let actor = Actor::new(&(store.root() / "actor"), architecture, action_dim as i64);
         load_store(&store, "", weights)?;
         store.freeze();
+        // One action on a blank observation: libtorch's first forward pass is slow (lazy
+        // initialisation), and in the live loop it would make the first step time out.
+        let blank = Observation {
+            floats: vec![0.0; architecture.input.floats],
+            images: architecture.input.images.map(|shape| vec![0; shape.len()]),
+        };
+        actor.act(&blank, true, device);
         Ok(Self {
             _store: store,
             actor,
