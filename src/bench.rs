@@ -5,24 +5,21 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
+
+use rand::SeedableRng;
 use std::time::{Duration, Instant};
 
-use agent::env::sim::RacingSettings;
-use agent::env::{
-    CaptureTiming, Delays, Env, EnvError, ImageShape, LiveConfig, LiveRacing, LoopReport,
-    Observation, ObservationSpace, ObserveReport, Pipeline, RealTimeConfig, RealTimeEnv,
-    RealTimeInterface, ScriptedWorld, SimEnv, follow_the_gap,
-};
-use agent::learn::{
-    Algorithm, InputShape, Learner, LearnerConfig, ReplayMemory, Transition, build_learner,
-};
 use anyhow::Context;
 use capture::WindowError;
 use clap::Args;
 use control::KeyboardConfig;
+use env::sim::RacingSettings;
+use env::{
+    CaptureTiming, Env, EnvError, LiveConfig, LiveRacing, LoopReport, ObserveReport, Pipeline,
+    RealTimeConfig, RealTimeEnv, RealTimeInterface, ScriptedWorld, SimEnv, follow_the_gap,
+};
 use indicatif::{ProgressBar, ProgressStyle};
-use rand::{RngExt, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use policy::{Policy, PolicyShape};
 use serde_json::json;
 use tracks::Autopilot;
 
@@ -77,14 +74,15 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
         args.hz.iter().all(|&hz| hz > 0.0 && hz <= 10_000.0) && args.steps >= 2,
         "--hz takes rates from 0 to 10000 and --steps at least 2"
     );
-    let stop: &'static AtomicBool = Box::leak(Box::new(AtomicBool::new(false)));
-    ctrlc::set_handler(|| stop.store(true, Ordering::Relaxed))
-        .context("installing the Ctrl-C handler")?;
+    let stop = crate::stop_flag()?;
     if args.env {
         bench_sim_env(config, &args)?;
     }
     if args.learn {
-        bench_learn(config, &args)?;
+        #[cfg(feature = "torch")]
+        crate::bench_learn::run(config, args.updates, args.json)?;
+        #[cfg(not(feature = "torch"))]
+        return Err(crate::needs_libtorch("bench --learn"));
     }
     if args.remote {
         crate::bench_remote::run(config, args.json)?;
@@ -112,7 +110,8 @@ const LIVE_RUNS: [(f64, CaptureTiming); 3] = [
 ];
 
 /// The live loop on a `rtrl sim` window started for it, driven by the gap-following driver
-/// while a policy of the config's networks (untrained) infers on every observation.
+/// while a policy of the config's networks (untrained, pure Rust as `rtrl run` drives)
+/// infers on every observation.
 fn bench_live(config: &Config, args: &BenchArgs, stop: &AtomicBool) -> anyhow::Result<()> {
     anyhow::ensure!(
         std::env::var_os("DISPLAY").is_some(),
@@ -125,7 +124,6 @@ fn bench_live(config: &Config, args: &BenchArgs, stop: &AtomicBool) -> anyhow::R
         ..config.live.clone()
     };
     let racing = config.racing();
-    tch::set_num_threads(1);
     for (hz, capture) in LIVE_RUNS {
         let interface = connect_when_shown(&live, &racing, &config.keyboard)?;
         let timing = RealTimeConfig {
@@ -133,14 +131,17 @@ fn bench_live(config: &Config, args: &BenchArgs, stop: &AtomicBool) -> anyhow::R
             ..config.real_time.at_rate(hz)
         };
         let mut env = RealTimeEnv::new(interface, timing.clone())?;
-        let learner = build_learner(
-            &env.observation_space(),
-            env.action_space().dim,
-            config.learner.clone(),
-            tch::Device::Cpu,
-        )
-        .map_err(anyhow::Error::msg)?;
-        drive(&mut env, args, &timing, Some(&*learner), stop)?;
+        let space = env.observation_space();
+        let shape = PolicyShape {
+            observation_dim: space.float_len(),
+            images: space.images,
+            action_dim: env.action_space().dim,
+            hidden: config.learner.hidden.clone(),
+            cnn: config.learner.cnn.clone(),
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.seed);
+        let policy = Policy::untrained(shape, &mut rng).map_err(anyhow::Error::msg)?;
+        drive(&mut env, args, &timing, Some(&policy), stop)?;
         let parts = env.interface().timings().report();
         report(
             args,
@@ -176,7 +177,7 @@ fn drive<I: RealTimeInterface>(
     env: &mut RealTimeEnv<I>,
     args: &BenchArgs,
     timing: &RealTimeConfig,
-    policy: Option<&dyn Learner>,
+    policy: Option<&Policy>,
     stop: &AtomicBool,
 ) -> anyhow::Result<()> {
     let space = env.observation_space();
@@ -197,7 +198,7 @@ fn drive<I: RealTimeInterface>(
     for _ in 0..args.steps {
         anyhow::ensure!(!stop.load(Ordering::Relaxed), "interrupted");
         if let Some(policy) = policy {
-            policy.act(&observation, true);
+            policy.act(&observation);
         }
         let action = match lidar {
             Some(len) => follow_the_gap(&observation.floats, len / 4, 4, 50.0).to_vec(),
@@ -292,168 +293,6 @@ fn bench_sim_env(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
 /// SAC updates (lidar MLP and image CNN) and DCAC updates (K = 4), sampling included, on
 /// memories of random steps with random delays (ω ∈ 0..2, α ∈ 1..3). The CNN update is timed
 /// over a hundredth of `--updates` (at least 3).
-fn bench_learn(config: &Config, args: &BenchArgs) -> anyhow::Result<()> {
-    const ACTION: usize = 3;
-    const WINDOW: usize = 4;
-    let device = config.device.resolve().context("choosing the device")?;
-    // The lidar observation (83 floats); for DCAC plus a delayed env's 4-action buffer and
-    // one-hot ω and κ, as DelayedEnv lays it out; the image observation of SimEnv.
-    let lidar = ObservationSpace::floats(&[("speed", 1), ("lidar", 76), ("actions", 6)]);
-    let delayed = lidar
-        .clone()
-        .and("actions", WINDOW * ACTION)
-        .and("omega", 3)
-        .and("kappa", 4);
-    let images = ObservationSpace::floats(&[("speed", 1), ("gear", 1), ("rpm", 1), ("actions", 6)])
-        .with_images(ImageShape { depth: 4, side: 64 });
-    // The same settings as benches/update_pytorch.py: fixed α = 1.
-    let base = LearnerConfig {
-        alpha: 1.0,
-        learn_alpha: false,
-        ..LearnerConfig::default()
-    };
-    let cnn_updates = (args.updates / 100).max(3);
-    for (name, algorithm, space, updates) in [
-        ("sac", Algorithm::Sac, lidar, args.updates),
-        ("dcac", Algorithm::Dcac, delayed, args.updates),
-        ("sac-cnn", Algorithm::Sac, images, cnn_updates),
-    ] {
-        tch::manual_seed(config.seed as i64);
-        let learner_config = LearnerConfig {
-            algorithm,
-            ..base.clone()
-        };
-        let (batch, hidden) = (learner_config.batch_size, learner_config.hidden.clone());
-        let mut learner =
-            build_learner(&space, ACTION, learner_config, device).map_err(anyhow::Error::msg)?;
-        let memory = random_memory(&space, ACTION, config.seed);
-        let mut rng = ChaCha8Rng::seed_from_u64(config.seed + 1);
-        let samples = 200;
-        let started = Instant::now();
-        for _ in 0..samples {
-            memory.sample(batch, &mut rng, device);
-        }
-        let sample_us = started.elapsed().as_secs_f64() * 1e6 / f64::from(samples);
-        // Inference as the real-time loop does it: one observation, the policy's mode.
-        let observation = random_observation(&space, &mut rng);
-        let acts = 200;
-        let started = Instant::now();
-        for _ in 0..acts {
-            learner.act(&observation, true);
-        }
-        let act_us = started.elapsed().as_secs_f64() * 1e6 / f64::from(acts);
-        for _ in 0..updates.min(20) {
-            learner.update(&memory, &mut rng);
-        }
-        let started = Instant::now();
-        for _ in 0..updates {
-            learner.update(&memory, &mut rng);
-        }
-        let per_second = updates as f64 / started.elapsed().as_secs_f64();
-        let window = if algorithm == Algorithm::Dcac {
-            WINDOW
-        } else {
-            1
-        };
-        if args.json {
-            println!(
-                "{}",
-                json!({"learn": name, "observation": space.to_string(), "action": ACTION,
-                       "window": window, "batch": batch, "hidden": hidden,
-                       "device": format!("{device:?}"), "updates": updates,
-                       "updates_per_second": per_second, "sample_us": sample_us,
-                       "act_us": act_us,
-                       "memory_bytes_per_step": memory.memory_bytes() / MEMORY_STEPS})
-            );
-        } else {
-            println!(
-                "{name} update ({space} → {hidden:?}, batch {batch}, window {window}) on \
-                 {device:?}: {per_second:.1} updates/s; sampling a batch {sample_us:.0} µs; \
-                 acting {act_us:.0} µs; memory {} bytes a step",
-                memory.memory_bytes() / MEMORY_STEPS
-            );
-        }
-    }
-    Ok(())
-}
-
-/// Steps in the memories `rtrl bench --learn` samples from.
-const MEMORY_STEPS: usize = 10_000;
-
-fn random_floats(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-    (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
-}
-
-/// A random observation of `space`; its image stack is one random frame repeated, as at a
-/// reset.
-fn random_observation(space: &ObservationSpace, rng: &mut ChaCha8Rng) -> Observation {
-    Observation {
-        floats: random_floats(rng, space.float_len()),
-        images: space.images.map(|shape| {
-            let frame: Vec<u8> = (0..shape.side * shape.side).map(|_| rng.random()).collect();
-            frame.repeat(shape.depth)
-        }),
-    }
-}
-
-/// The observation after `previous`: new floats, the stack moved on by one random frame.
-fn next_observation(
-    space: &ObservationSpace,
-    rng: &mut ChaCha8Rng,
-    previous: &Observation,
-) -> Observation {
-    let fresh = random_observation(space, rng);
-    let images = previous
-        .images
-        .as_ref()
-        .zip(space.images)
-        .map(|(stack, shape)| {
-            let frame_len = shape.side * shape.side;
-            [
-                &stack[frame_len..],
-                &fresh.images.as_ref().expect("a stack")[..frame_len],
-            ]
-            .concat()
-        });
-    Observation {
-        floats: fresh.floats,
-        images,
-    }
-}
-
-/// [`MEMORY_STEPS`] random steps in episodes of 200, with random delays; image stacks move on
-/// by one random frame a step, as an env's do.
-fn random_memory(space: &ObservationSpace, action_dim: usize, seed: u64) -> ReplayMemory {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut memory = ReplayMemory::new(MEMORY_STEPS, InputShape::from(space), action_dim);
-    let mut observation = random_observation(space, &mut rng);
-    for k in 0..MEMORY_STEPS {
-        let action = random_floats(&mut rng, action_dim);
-        let next = next_observation(space, &mut rng, &observation);
-        let delays = Delays {
-            omega: rng.random_range(0..=2),
-            alpha: rng.random_range(1..=3),
-            kappa: 0,
-        };
-        let end = k % 200 == 199;
-        memory.push(&Transition {
-            observation: &observation,
-            action: &action,
-            reward: f64::from(action[0]),
-            next_observation: &next,
-            terminal: false,
-            end,
-            delays: Some(delays),
-        });
-        observation = if end {
-            random_observation(space, &mut rng)
-        } else {
-            next
-        };
-    }
-    memory
-}
-
 /// `rtrl sim` as a child process, killed (by PID) when dropped.
 struct SimProcess {
     child: Child,

@@ -6,13 +6,14 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use agent::env::sim::RacingSettings;
-use agent::env::{Env, Pipeline, SimEnv};
-use agent::learn::{InputShape, LearnerConfig, PolicyShape, build_learner};
-use agent::remote::connection::{self, Client, Credentials, Transport};
-use agent::remote::proto::{PullRequest, Role, SampleBatch, WatchRequest};
-use agent::remote::samples::OwnedStep;
-use agent::remote::{
+use env::sim::RacingSettings;
+use env::{Env, Pipeline, SimEnv};
+use learn::LearnerConfig;
+use policy::{InputShape, PolicyShape};
+use remote::connection::{self, Client, Credentials, Transport};
+use remote::proto::{PullRequest, Role, SampleBatch, WatchRequest};
+use remote::samples::OwnedStep;
+use remote::{
     RelayHandle, RemoteConfig, SampleDecoder, SampleEncoder, generate_certificate, weights,
 };
 use serde_json::json;
@@ -205,19 +206,11 @@ async fn broadcast(
     remote: &RemoteConfig,
     shape: &PolicyShape,
 ) -> anyhow::Result<(usize, Vec<f64>)> {
-    let space = agent::env::ObservationSpace::floats(&[("floats", shape.observation_dim)]);
-    let space = match shape.images {
-        Some(images) => space.with_images(images),
-        None => space,
-    };
-    let learner = build_learner(
-        &space,
-        shape.action_dim,
-        LearnerConfig::default(),
-        tch::Device::Cpu,
-    )
-    .map_err(anyhow::Error::msg)?;
-    let tensors = learner.policy_state();
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+    let tensors: Vec<_> = policy::untrained_weights(shape, &mut rng)
+        .map_err(anyhow::Error::msg)?
+        .into_iter()
+        .collect();
     let run = rand::random();
     let mut watchers = Vec::new();
     for _ in 0..WORKERS {

@@ -3,14 +3,16 @@
 
 use std::path::Path;
 
-use agent::device::DeviceChoice;
-use agent::env::sim::RacingSettings;
-use agent::env::{DelayConfig, LiveConfig, Pipeline, RealTimeConfig, SimConfig};
-use agent::learn::{LearnerConfig, TrainConfig};
-use agent::remote::RemoteConfig;
 use anyhow::Context;
 use capture::{LidarConfig, StackConfig};
 use control::KeyboardConfig;
+use env::sim::RacingSettings;
+use env::{
+    DelayConfig, Env, EnvError, EnvKind, LiveConfig, Pipeline, RealTimeConfig, SimConfig, make_env,
+};
+use learn::device::DeviceChoice;
+use learn::{LearnerConfig, TrainConfig};
+use remote::RemoteConfig;
 use reward::RewardConfig;
 use serde::{Deserialize, Serialize};
 
@@ -79,6 +81,33 @@ impl Config {
         }
     }
 
+    /// The turn-based env of `[train]` (the synthetic track or the pendulum, delayed or not).
+    pub fn make_env(&self, seed: u64) -> Result<Box<dyn Env>, EnvError> {
+        let delays = self.train.delayed.then_some(&self.delays);
+        make_env(self.train.env, &self.sim, &self.racing(), delays, seed)
+    }
+
+    /// The config of evaluation laps: starts spread by `[train] eval_start_*`.
+    pub fn evaluation(&self) -> Self {
+        let mut evaluation = self.clone();
+        evaluation.sim.start_lateral = self.train.eval_start_lateral;
+        evaluation.sim.start_heading = self.train.eval_start_heading;
+        evaluation
+    }
+
+    /// The track, or `pendulum`, and ` (delayed)`.
+    pub fn world_name(&self) -> String {
+        let world = match self.train.env {
+            EnvKind::Sim => self.sim.track.clone(),
+            EnvKind::Pendulum => "pendulum".into(),
+        };
+        if self.train.delayed {
+            format!("{world} (delayed)")
+        } else {
+            world
+        }
+    }
+
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("the config is plain TOML data")
     }
@@ -105,13 +134,13 @@ mod tests {
         config.reward.look_ahead = 300;
         config.keyboard.layout = control::keyboard::Layout::Wasd;
         config.pipeline = Pipeline::Images;
-        config.real_time = agent::env::RealTimeConfig::default().at_rate(50.0);
+        config.real_time = env::RealTimeConfig::default().at_rate(50.0);
         config.sim.track = "oval".into();
-        config.live.profile = agent::env::LiveProfile::Trackmania;
+        config.live.profile = env::LiveProfile::Trackmania;
         config.live.path = Some("maps/a.path.json".into());
-        config.delays.action = agent::env::DelayLaw::Uniform { low: 0, high: 2 };
+        config.delays.action = env::DelayLaw::Uniform { low: 0, high: 2 };
         config.learner.hidden = vec![64];
-        config.learner.algorithm = agent::learn::Algorithm::Dcac;
+        config.learner.algorithm = learn::Algorithm::Dcac;
         config.train.steps = 5;
         assert_eq!(Config::parse(&config.to_toml()).unwrap(), config);
     }

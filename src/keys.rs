@@ -1,10 +1,9 @@
 //! `rtrl keys`: holds an action on the keyboard for a while, to check that the game (or
 //! `rtrl sim`) receives rtrl's inputs. Keys are let go at the end, on Ctrl-C and on panic.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use clap::Args;
 use control::keyboard::{Layout, RespawnKey};
 use control::{Action, Controller, KeyboardConfig, KeyboardController};
@@ -47,9 +46,7 @@ fn parse_layout(text: &str) -> Result<Layout, String> {
 }
 
 pub fn run(args: KeysArgs, configured: &KeyboardConfig) -> anyhow::Result<()> {
-    let stop: &'static AtomicBool = Box::leak(Box::new(AtomicBool::new(false)));
-    ctrlc::set_handler(|| stop.store(true, Ordering::Relaxed))
-        .context("installing the Ctrl-C handler")?;
+    let stop = crate::stop_flag()?;
     let config = KeyboardConfig {
         layout: args.layout,
         respawn: if args.backspace {

@@ -1,24 +1,34 @@
 //! `rtrl`: the command line. Wiring only: every capability lives in a workspace crate.
 
 mod bench;
+#[cfg(feature = "torch")]
+mod bench_learn;
 mod bench_remote;
 mod config;
 mod keys;
 mod observe;
 mod plot;
+#[cfg(feature = "torch")]
+mod progress;
 mod record;
 mod remote;
+mod run;
 mod sim;
+#[cfg(feature = "torch")]
 mod train;
+#[cfg(feature = "torch")]
 mod train_live;
+#[cfg(feature = "torch")]
+mod trainer;
 
 use std::path::PathBuf;
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, Ordering};
 
-use agent::device::DeviceChoice;
-use agent::torch_check::{self, FitReport};
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use config::Config;
+use learn::device::DeviceChoice;
 
 #[derive(Parser)]
 #[command(
@@ -43,9 +53,9 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Train a driver with SAC on the synthetic track (default: lidar, classic) into a run folder.
-    Train(train::TrainArgs),
+    Train(TrainArgs),
     /// Drive a saved policy for some laps and print lap times and finishes.
-    Run(train::RunArgs),
+    Run(run::RunArgs),
     /// Learning curves and the best lap's map of a training run, as PNG.
     Plot(plot::PlotArgs),
     /// Check this installation: libtorch links, CUDA is seen, a small network learns.
@@ -73,13 +83,50 @@ enum Command {
     /// The relay of remote training: workers and the trainer both connect to it (TLS, token).
     Serve(remote::ServeArgs),
     /// Learn from the samples of remote workers and broadcast the policy to them.
-    Trainer(remote::TrainerArgs),
+    Trainer(TrainerArgs),
     /// Drive an env (synthetic or live) for a remote trainer: samples out, weights in.
     Worker(remote::WorkerArgs),
 }
 
-/// Full-batch Adam steps of the libtorch learning check.
-const CHECK_STEPS: usize = 600;
+#[cfg(feature = "torch")]
+use {train::TrainArgs, trainer::TrainerArgs};
+
+/// Without libtorch, the commands that learn take any arguments and say what to use instead.
+#[cfg(not(feature = "torch"))]
+#[derive(clap::Args, Debug)]
+struct NoTorchArgs {
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+    _ignored: Vec<String>,
+}
+#[cfg(not(feature = "torch"))]
+use {NoTorchArgs as TrainArgs, NoTorchArgs as TrainerArgs};
+
+/// What the libtorch-free build says for `command`.
+#[cfg(not(feature = "torch"))]
+fn needs_libtorch(command: &str) -> anyhow::Error {
+    anyhow::anyhow!(
+        "`rtrl {command}` learns, and this rtrl was built without libtorch (the play side): \
+         train with an rtrl built with the default features (`./x build`), or train remotely \
+         with `rtrl trainer` on such a machine and `rtrl worker` here"
+    )
+}
+
+/// The one stop flag of every command that runs until stopped: raised by Ctrl-C and
+/// SIGTERM (the handler is installed by the first call), so that the command ends its loop,
+/// releases keys and saves what it must. Commands that never call it keep the default
+/// signal behaviour.
+pub fn stop_flag() -> anyhow::Result<&'static AtomicBool> {
+    static STOP: AtomicBool = AtomicBool::new(false);
+    static HANDLER: OnceLock<Result<(), String>> = OnceLock::new();
+    HANDLER
+        .get_or_init(|| {
+            ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed)).map_err(|e| e.to_string())
+        })
+        .clone()
+        .map_err(anyhow::Error::msg)
+        .context("installing the Ctrl-C / SIGTERM handler")?;
+    Ok(&STOP)
+}
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
@@ -91,17 +138,20 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let config = effective_config(&cli)?;
     match cli.command {
+        #[cfg(feature = "torch")]
         Command::Train(args) => train::train(args, &config)?,
-        Command::Run(args) => train::run(args, &config)?,
+        #[cfg(feature = "torch")]
+        Command::Doctor { json } => train::doctor(&config, json)?,
+        #[cfg(feature = "torch")]
+        Command::Trainer(args) => trainer::trainer(args, &config)?,
+        #[cfg(not(feature = "torch"))]
+        Command::Train(_) => return Err(needs_libtorch("train")),
+        #[cfg(not(feature = "torch"))]
+        Command::Doctor { .. } => return Err(needs_libtorch("doctor")),
+        #[cfg(not(feature = "torch"))]
+        Command::Trainer(_) => return Err(needs_libtorch("trainer")),
+        Command::Run(args) => run::run(args, &config)?,
         Command::Plot(args) => plot::run(args)?,
-        Command::Doctor { json } => {
-            let report = run_check(&config)?;
-            if json {
-                println!("{}", serde_json::to_string(&report)?);
-            } else {
-                print_report(&report);
-            }
-        }
         Command::Config => print!("{}", config.to_toml()),
         Command::Sim(args) => sim::run(args)?,
         Command::Check(args) => observe::check(args, &config)?,
@@ -111,7 +161,6 @@ fn main() -> anyhow::Result<()> {
         Command::Keys(args) => keys::run(args, &config.keyboard)?,
         Command::Bench(args) => bench::run(args, &config)?,
         Command::Serve(args) => remote::serve(args, &config)?,
-        Command::Trainer(args) => remote::trainer(args, &config)?,
         Command::Worker(args) => remote::worker(args, &config)?,
     }
     Ok(())
@@ -129,30 +178,4 @@ fn effective_config(cli: &Cli) -> anyhow::Result<Config> {
         config.seed = seed;
     }
     Ok(config)
-}
-
-fn run_check(config: &Config) -> anyhow::Result<FitReport> {
-    let device = config.device.resolve().context("choosing the device")?;
-    tracing::info!(?device, "fitting a 2-64-64-1 MLP with Adam");
-    let seed = i64::try_from(config.seed).context("seed must be below 2^63")?;
-    let report = torch_check::fit_regression(device, seed, CHECK_STEPS);
-    anyhow::ensure!(
-        report.final_loss.is_finite() && report.loss_reduction() > 10.0,
-        "libtorch runs but did not learn: loss {:.4} → {:.4}",
-        report.initial_loss,
-        report.final_loss
-    );
-    Ok(report)
-}
-
-fn print_report(report: &FitReport) {
-    println!(
-        "libtorch OK on {} (CUDA available: {}): regression loss {:.4} → {:.6} in {} Adam steps, {:.0}× smaller",
-        report.device,
-        report.cuda_available,
-        report.initial_loss,
-        report.final_loss,
-        report.steps,
-        report.loss_reduction()
-    );
 }

@@ -2,7 +2,7 @@
 //! window or a recorded sequence.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -141,13 +141,6 @@ fn check_frame(path: &Path, args: &CheckArgs, config: &Config) -> anyhow::Result
     Ok(())
 }
 
-fn stop_on_ctrl_c() -> anyhow::Result<&'static AtomicBool> {
-    let stop: &'static AtomicBool = Box::leak(Box::new(AtomicBool::new(false)));
-    ctrlc::set_handler(|| stop.store(true, Ordering::Relaxed))
-        .context("installing the Ctrl-C handler")?;
-    Ok(stop)
-}
-
 fn check_live(args: &CheckArgs, config: &Config) -> anyhow::Result<()> {
     let mut window = WindowCapture::open(&args.window, None, args.method)?;
     let (width, height) = window.size();
@@ -169,7 +162,7 @@ fn check_live(args: &CheckArgs, config: &Config) -> anyhow::Result<()> {
     if let Err(e) = telemetry.wait_newer(0, Duration::from_secs(2)) {
         tracing::warn!("{e}; carrying on without speed");
     }
-    let stop = stop_on_ctrl_c()?;
+    let stop = crate::stop_flag()?;
     let mut scan = vec![0.0; lidar.beam_count()];
     let (mut capture_us, mut lidar_us) = (Vec::new(), Vec::new());
     let mut index = 0;
@@ -307,7 +300,7 @@ pub fn capture(args: CaptureArgs) -> anyhow::Result<()> {
         }
         None => None,
     };
-    let stop = stop_on_ctrl_c()?;
+    let stop = crate::stop_flag()?;
     let period = Duration::from_secs_f64(1.0 / args.fps);
     let started = Instant::now();
     let mut next = started;

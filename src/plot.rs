@@ -5,18 +5,21 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use agent::env::DelayLaw;
-use agent::learn::{EpisodeReport, TrainEnv, UpdateStats};
 use anyhow::Context;
 use capture::Frame;
 use clap::Args;
+use env::DelayLaw;
+use env::EnvKind;
+use learn::run_folder::{
+    CONFIG_FILE, EPISODES_FILE, UPDATES_FILE, limit_lap_time, read_best_lap, read_jsonl,
+};
+use learn::{EpisodeReport, UpdateStats};
 use plotters::prelude::*;
 use tracks::Track;
 use tracks::picture::draw_map;
 use tracks::render::Raster;
 
 use crate::config::Config;
-use crate::train::{BEST_LAP_FILE, BestLap, EPISODES_FILE, UPDATES_FILE, limit_lap_time};
 
 #[derive(Args, Debug)]
 pub struct PlotArgs {
@@ -51,7 +54,7 @@ pub fn run(args: PlotArgs) -> anyhow::Result<()> {
 }
 
 fn load_run(run: &Path) -> anyhow::Result<(Config, Vec<EpisodeReport>)> {
-    let config = Config::load(&run.join("config.toml"))
+    let config = Config::load(&run.join(CONFIG_FILE))
         .with_context(|| format!("{} is not an rtrl run folder", run.display()))?;
     let episodes: Vec<EpisodeReport> = read_jsonl(&run.join(EPISODES_FILE))?;
     anyhow::ensure!(
@@ -66,7 +69,7 @@ fn plot_run(run: &Path, out: &Path) -> anyhow::Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let (config, episodes) = load_run(run)?;
     let updates: Vec<UpdateStats> = read_jsonl(&run.join(UPDATES_FILE))?;
-    if config.train.env != TrainEnv::Sim {
+    if config.train.env != EnvKind::Sim {
         let curves = out.join("learning.png");
         draw_curves(&curves, "pendulum", None, &episodes, &updates)?;
         println!("{}", curves.display());
@@ -77,9 +80,7 @@ fn plot_run(run: &Path, out: &Path) -> anyhow::Result<()> {
     let curves = out.join("learning.png");
     draw_curves(&curves, &config.sim.track, Some(limit), &episodes, &updates)?;
     println!("{}", curves.display());
-    if let Ok(bytes) = std::fs::read(run.join(BEST_LAP_FILE)) {
-        let best: BestLap = serde_json::from_slice(&bytes)
-            .with_context(|| format!("{} does not parse", BEST_LAP_FILE))?;
+    if let Some(best) = read_best_lap(run)? {
         let (rgba, height) = draw_map(&track, &Raster::new(&track), &best.positions, 800);
         let map = out.join("best_lap.png");
         Frame::from_rgba(800, height as u32, rgba, std::time::Instant::now())?.save_png(&map)?;
@@ -91,18 +92,6 @@ fn plot_run(run: &Path, out: &Path) -> anyhow::Result<()> {
         );
     }
     Ok(())
-}
-
-fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<Vec<T>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, line)| !line.trim().is_empty())
-        .map(|(k, line)| {
-            serde_json::from_str(line).with_context(|| format!("{} line {}", path.display(), k + 1))
-        })
-        .collect()
 }
 
 fn register_font() -> anyhow::Result<()> {
@@ -284,8 +273,8 @@ fn compare(runs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
     for run in runs {
         let (config, episodes) = load_run(run)?;
         let world = match config.train.env {
-            TrainEnv::Sim => config.sim.track.clone(),
-            TrainEnv::Pendulum => "pendulum".into(),
+            EnvKind::Sim => config.sim.track.clone(),
+            EnvKind::Pendulum => "pendulum".into(),
         };
         let env = if config.train.delayed {
             format!(

@@ -3,14 +3,14 @@
 
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use agent::env::LiveConfig;
-use agent::env::sim::SimConfig;
-use agent::learn::demonstration::record_autopilot;
 use anyhow::Context;
 use clap::Args;
+use env::LiveConfig;
+use env::record_autopilot;
+use env::sim::SimConfig;
 use indicatif::{ProgressBar, ProgressStyle};
 use reward::{DemoPath, TelemetryClient};
 use tracks::{Autopilot, CarParams, Track, World};
@@ -126,9 +126,7 @@ fn autopilot_lap(track: &str) -> anyhow::Result<Vec<[f64; 3]>> {
 fn feed_lap(args: &RecordArgs) -> anyhow::Result<Vec<[f64; 3]>> {
     let client = TelemetryClient::connect(&args.telemetry)?;
     let silence = Duration::from_secs_f64(args.silence);
-    let stop: &'static AtomicBool = Box::leak(Box::new(AtomicBool::new(false)));
-    ctrlc::set_handler(|| stop.store(true, Ordering::Relaxed))
-        .context("installing the Ctrl-C handler")?;
+    let stop = crate::stop_flag()?;
     let bar = ProgressBar::new_spinner()
         .with_style(ProgressStyle::with_template("{spinner} {msg}").expect("a valid template"));
     bar.set_message(format!("waiting for telemetry on {}", args.telemetry));

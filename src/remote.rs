@@ -1,43 +1,35 @@
-//! `rtrl serve`, `rtrl trainer` and `rtrl worker`: training split across machines
-//! (DESIGN.md §8). Wiring only: the relay, the trainer and the worker live in `agent::remote`.
+//! `rtrl serve` and `rtrl worker`: the relay and the workers of training split across
+//! machines (`rtrl trainer` is in `trainer.rs`). Wiring only: they live in the `remote` crate.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 
-use agent::env::{Env, LiveRacing, ObservationSpace, RealTimeEnv};
-use agent::learn::checkpoint::write_atomically;
-use agent::learn::{Learning, build_learner};
-use agent::remote::trainer::{TrainerEvent, TrainerSettings};
-use agent::remote::{
-    Credentials, Relay, RemoteConfig, RemoteTrainer, WorkerEvent, WorkerSettings,
-    generate_certificate, worker,
-};
 use anyhow::Context;
 use clap::Args;
+use env::{LiveRacing, RealTimeEnv};
+use learn::run_folder::write_atomically;
+use remote::{
+    Credentials, Relay, RemoteConfig, WorkerEvent, WorkerSettings, generate_certificate, worker,
+};
 
 use crate::config::Config;
-use crate::train::{
-    CONFIG_FILE, CONFIG_KEY, RunLog, algorithm_name, make_env, new_run_folder, progress_bar,
-};
 
 /// Where the relay is and how to trust it: flags over `[remote]`.
 #[derive(Args, Debug, Clone)]
 pub struct ConnectionArgs {
     /// The token file (overrides `[remote] token_file`; `RTRL_TOKEN` wins over both).
     #[arg(long, value_name = "FILE")]
-    token_file: Option<PathBuf>,
+    pub token_file: Option<PathBuf>,
     /// The relay's certificate, PEM (overrides `[remote] cert`).
     #[arg(long, value_name = "FILE")]
-    cert: Option<PathBuf>,
+    pub cert: Option<PathBuf>,
     /// Plain text instead of TLS: loopback only.
     #[arg(long)]
-    insecure: bool,
+    pub insecure: bool,
 }
 
 impl ConnectionArgs {
-    fn apply(&self, remote: &mut RemoteConfig) {
+    pub fn apply(&self, remote: &mut RemoteConfig) {
         if let Some(token) = &self.token_file {
             remote.token_file = Some(token.clone());
         }
@@ -67,24 +59,6 @@ pub struct ServeArgs {
 }
 
 #[derive(Args, Debug)]
-pub struct TrainerArgs {
-    /// The relay, host:port (overrides `[remote] relay`).
-    #[arg(long)]
-    relay: Option<String>,
-    /// Run folder [default: runs/remote-ALGORITHM-seedSEED, numbered when taken].
-    #[arg(long, conflicts_with = "resume")]
-    out: Option<PathBuf>,
-    /// Continue the run in DIR from its last checkpoint, with its config.
-    #[arg(long, value_name = "DIR")]
-    resume: Option<PathBuf>,
-    /// Overrides `[train] steps`: samples to learn from.
-    #[arg(long)]
-    steps: Option<usize>,
-    #[command(flatten)]
-    connection: ConnectionArgs,
-}
-
-#[derive(Args, Debug)]
 pub struct WorkerArgs {
     /// The relay, host:port (overrides `[remote] relay`).
     #[arg(long)]
@@ -108,15 +82,6 @@ pub struct WorkerArgs {
     connection: ConnectionArgs,
 }
 
-/// Raised by Ctrl-C (and SIGTERM through ctrlc's `termination` feature, when enabled).
-fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let handler = stop.clone();
-    ctrlc::set_handler(move || handler.store(true, Ordering::Relaxed))
-        .context("installing the Ctrl-C handler")?;
-    Ok(stop)
-}
-
 pub fn serve(args: ServeArgs, config: &Config) -> anyhow::Result<()> {
     if let Some(dir) = &args.gen_cert {
         return write_certificate(dir, &args.hosts);
@@ -129,7 +94,7 @@ pub fn serve(args: ServeArgs, config: &Config) -> anyhow::Result<()> {
     let listen = args.listen.unwrap_or_else(|| remote.listen.clone());
     let credentials = Credentials::load(&remote, args.connection.insecure, true)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the relay's runtime")?;
-    let stop = stop_flag()?;
+    let stop = crate::stop_flag()?;
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(&listen)
             .await
@@ -207,137 +172,6 @@ fn write_certificate(dir: &Path, hosts: &[String]) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
-    // Where the relay is and how to reach it are this machine's, not the run's.
-    let mut remote = config.remote.clone();
-    let (dir, mut config) = match &args.resume {
-        Some(dir) => (
-            dir.clone(),
-            Config::load(&dir.join(CONFIG_FILE)).context("resuming: the run's config")?,
-        ),
-        None => {
-            let name = format!(
-                "remote-{}-seed{}",
-                algorithm_name(config.learner.algorithm).to_lowercase(),
-                config.seed
-            );
-            (new_run_folder(args.out.as_deref(), &name)?, config.clone())
-        }
-    };
-    args.connection.apply(&mut remote);
-    if let Some(relay) = &args.relay {
-        remote.relay = relay.clone();
-    }
-    if let Some(steps) = args.steps {
-        config.train.steps = steps;
-    }
-    let credentials = Credentials::load(&remote, args.connection.insecure, false)?;
-    let env = make_env(&config, config.seed)?;
-    let (space, action_dim) = (env.observation_space(), env.action_space().dim);
-    drop(env);
-    let (learning, device) =
-        start_learning(&config, &dir, args.resume.is_some(), &space, action_dim)?;
-    println!(
-        "rtrl trainer: {} (observation: {space}) on {device:?}, {} samples from the relay at {}, run folder {}",
-        algorithm_name(config.learner.algorithm),
-        config.train.steps,
-        remote.relay,
-        dir.display()
-    );
-    let settings = TrainerSettings {
-        name: format!("trainer-{}", std::process::id()),
-        relay: remote.relay.clone(),
-        credentials,
-        config: remote,
-        seed: config.seed,
-    };
-    let mut trainer = RemoteTrainer::new(learning, settings);
-    let stop = stop_flag()?;
-    run_trainer(&mut trainer, &stop, &dir)?;
-    let counters = trainer.learning().counters();
-    println!(
-        "{} samples, {} updates in {:.1} min; policy {} (drive it: rtrl run --policy {})",
-        counters.env_steps,
-        counters.updates,
-        counters.wall_seconds / 60.0,
-        dir.join(agent::learn::POLICY_FILE).display(),
-        dir.display()
-    );
-    Ok(())
-}
-
-/// The learning of the run in `dir` for observations of `space`, and its device: resumed from
-/// its checkpoint, or new (the run's config written).
-pub fn start_learning(
-    config: &Config,
-    dir: &Path,
-    resume: bool,
-    space: &ObservationSpace,
-    action_dim: usize,
-) -> anyhow::Result<(Learning, tch::Device)> {
-    let device = config.device.resolve().context("choosing the device")?;
-    tch::manual_seed(config.seed as i64);
-    let learner = build_learner(space, action_dim, config.learner.clone(), device)
-        .map_err(anyhow::Error::msg)?;
-    let metadata = BTreeMap::from([(CONFIG_KEY.to_string(), config.to_toml())]);
-    let mut learning = Learning::new(
-        learner,
-        space,
-        action_dim,
-        config.train.clone(),
-        dir,
-        metadata,
-    );
-    if resume {
-        learning.resume()?;
-    } else {
-        write_atomically(&dir.join(CONFIG_FILE), config.to_toml().as_bytes())?;
-    }
-    Ok((learning, device))
-}
-
-/// Learns from the relay's samples to the run's budget (or `stop`), its events into the run's
-/// reports and a progress bar.
-pub fn run_trainer(
-    trainer: &mut RemoteTrainer,
-    stop: &AtomicBool,
-    dir: &Path,
-) -> anyhow::Result<()> {
-    let mut log = RunLog::open(dir)?;
-    let bar = progress_bar(trainer.learning().config().steps as u64);
-    bar.set_position(trainer.learning().counters().env_steps);
-    let mut failure = None;
-    trainer.run(stop, |event| {
-        let result = match event {
-            TrainerEvent::Train(event) => log.record(&event, &bar),
-            TrainerEvent::Published(version) => {
-                log.published(version);
-                Ok(())
-            }
-            TrainerEvent::Rejected { worker, reason } => {
-                bar.suspend(|| tracing::warn!(worker, "discarded a sample batch: {reason}"));
-                Ok(())
-            }
-            TrainerEvent::Connected => {
-                bar.suspend(|| println!("connected to the relay again"));
-                Ok(())
-            }
-            TrainerEvent::Disconnected(reason) => {
-                bar.suspend(|| println!("relay away ({reason}): waiting for it"));
-                Ok(())
-            }
-        };
-        if let Err(error) = result {
-            failure.get_or_insert(error);
-        }
-    })?;
-    bar.finish_and_clear();
-    match failure {
-        Some(error) => Err(error.context("writing the run's reports")),
-        None => Ok(()),
-    }
-}
-
 pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {
     let mut remote = config.remote.clone();
     args.connection.apply(&mut remote);
@@ -365,9 +199,8 @@ pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {
         max_rate: args.max_rate,
         episodes: args.episodes,
         verify_samples: args.verify_samples || cfg!(debug_assertions),
-        device: config.device.resolve().context("choosing the device")?,
     };
-    let stop = stop_flag()?;
+    let stop = crate::stop_flag()?;
     println!(
         "rtrl worker {name}: {} env, samples to the relay at {}",
         if args.live { "live" } else { "synthetic" },
@@ -404,10 +237,10 @@ pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {
         let racing = config.racing();
         let interface = LiveRacing::connect(&config.live, &racing, &config.keyboard)?;
         let mut env = RealTimeEnv::new(interface, racing.timing.clone())?;
-        worker::run(&mut env, &settings, &stop, on_event)?
+        worker::run(&mut env, &settings, stop, on_event)?
     } else {
-        let mut env = make_env(config, config.seed)?;
-        worker::run(&mut env, &settings, &stop, on_event)?
+        let mut env = config.make_env(config.seed)?;
+        worker::run(&mut env, &settings, stop, on_event)?
     };
     println!("rtrl worker {name}: {}", serde_json::to_string(&report)?);
     Ok(())

@@ -3,7 +3,6 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -100,9 +99,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         args.fps > 0.0 && args.time_scale > 0.0,
         "--fps and --time-scale must be positive"
     );
-    let stop: &'static AtomicBool = Box::leak(Box::new(AtomicBool::new(false)));
-    ctrlc::set_handler(|| stop.store(true, std::sync::atomic::Ordering::Relaxed))
-        .context("installing the Ctrl-C handler")?;
+    let stop = crate::stop_flag()?;
     let name = track.name.clone();
     let report = game::run(track, &options, stop, |address| {
         println!("rtrl sim: track {name}, telemetry on {address}");

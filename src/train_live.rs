@@ -3,27 +3,23 @@
 //! never stall the control loop), and a worker driving the live window on this thread.
 
 use std::path::Path;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 
-use agent::env::{Env, LiveRacing, LoopReport, ObserveReport, RealTimeEnv};
-use agent::learn::checkpoint::write_atomically;
-use agent::learn::{Counters, POLICY_FILE};
-use agent::remote::trainer::TrainerSettings;
-use agent::remote::{
+use anyhow::Context;
+use env::{Env, LiveRacing, LoopReport, ObserveReport, RealTimeEnv};
+use learn::Counters;
+use learn::run_folder::{LIVE_FILE, POLICY_FILE, write_json};
+use remote::trainer::TrainerSettings;
+use remote::{
     Credentials, RelayHandle, RemoteTrainer, Transport, WorkerEvent, WorkerReport, WorkerSettings,
     new_token, worker,
 };
-use anyhow::Context;
 use serde::Serialize;
 
 use crate::config::Config;
-use crate::remote::{run_trainer, start_learning};
-use crate::train::algorithm_name;
+use crate::trainer::{run_trainer, start_learning};
 
 /// The run's `live.json`: how the loop kept time and what the worker drove.
-pub const LIVE_FILE: &str = "live.json";
-
 #[derive(Serialize)]
 struct LiveRun<'a> {
     live_loop: &'a LoopReport,
@@ -45,16 +41,13 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
     };
     let relay = RelayHandle::start("127.0.0.1:0", &credentials, &config.remote)?;
     let address = relay.address.to_string();
-    let stop = Arc::new(AtomicBool::new(false));
-    let handler = stop.clone();
-    ctrlc::set_handler(move || handler.store(true, Ordering::Relaxed))
-        .context("installing the Ctrl-C handler")?;
+    let stop = crate::stop_flag()?;
 
     let device = config.device.resolve().context("choosing the device")?;
     println!(
         "rtrl train --live: {} on the {:?} window (observation: {space}), {} steps at {:.0} Hz \
          on {device:?}, run folder {}",
-        algorithm_name(config.learner.algorithm),
+        config.learner.algorithm.name(),
         config.live.window_title(),
         config.train.steps,
         1.0 / racing.timing.time_step,
@@ -68,14 +61,14 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
         seed: config.seed,
     };
     let trainer = {
-        let (stop, dir, config) = (stop.clone(), dir.to_owned(), config.clone());
+        let (dir, config) = (dir.to_owned(), config.clone());
         std::thread::Builder::new()
             .name("rtrl-trainer".into())
             .spawn(move || {
                 let learnt = (|| -> anyhow::Result<Counters> {
                     let (learning, _) = start_learning(&config, &dir, resume, &space, action_dim)?;
                     let mut trainer = RemoteTrainer::new(learning, settings);
-                    run_trainer(&mut trainer, &stop, &dir)?;
+                    run_trainer(&mut trainer, stop, &dir)?;
                     Ok(trainer.learning().counters().clone())
                 })();
                 // Done (or failed): the worker stops driving.
@@ -93,9 +86,8 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
         max_rate: None,
         episodes: None,
         verify_samples: cfg!(debug_assertions),
-        device,
     };
-    let driven = worker::run(&mut env, &settings, &stop, |event| {
+    let driven = worker::run(&mut env, &settings, stop, |event| {
         if let WorkerEvent::Dropped { steps, total } = event {
             tracing::warn!(
                 steps,
@@ -117,10 +109,7 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
         worker: &report,
         observe: env.interface().timings().report(),
     };
-    write_atomically(
-        &dir.join(LIVE_FILE),
-        serde_json::to_string_pretty(&live)?.as_bytes(),
-    )?;
+    write_json(&dir.join(LIVE_FILE), &live)?;
     println!("live loop: {}", live_loop.line());
     println!(
         "{} episodes, {} steps driven; {} samples learnt, {} updates in {:.1} min. Policy: {} \

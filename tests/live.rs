@@ -3,11 +3,11 @@
 
 use std::net::TcpListener;
 
-use agent::env::sim::RacingSettings;
-use agent::env::{
+use control::KeyboardConfig;
+use env::sim::RacingSettings;
+use env::{
     Env, EnvError, LiveConfig, LiveProfile, LiveRacing, Pipeline, RealTimeEnv, follow_the_gap,
 };
-use control::KeyboardConfig;
 
 mod common;
 use common::{focus_sim_window, rtrl, rtrl_on_cpu, start_sim, take_display, text};

@@ -10,12 +10,12 @@ use std::net::TcpStream;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use agent::remote::RemoteConfig;
-use agent::remote::connection::{self, Credentials, Transport};
-use agent::remote::proto::{
+use common::{Spawned, rtrl, text};
+use remote::RemoteConfig;
+use remote::connection::{self, Credentials, Transport};
+use remote::proto::{
     HelloRequest, Observation, PushReply, Role, SampleBatch, Segment, StatsRequest, Step,
 };
-use common::{Spawned, rtrl, text};
 
 /// The tests that train take turns: each runs four processes on the machine's cores.
 static TRAINING: std::sync::Mutex<()> = std::sync::Mutex::new(());

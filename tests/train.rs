@@ -167,8 +167,7 @@ fn a_recorded_autopilot_lap_prefills_the_memory_of_a_new_run() {
         "{stdout}"
     );
     // The memory in the final checkpoint holds the lap and every env step after it.
-    let memory =
-        agent::learn::TensorFile::read(&run.join("checkpoint/memory.safetensors")).unwrap();
+    let memory = learn::TensorFile::read(&run.join("checkpoint/memory.safetensors")).unwrap();
     let held = memory.tensors["fill"].int64_value(&[0]) as usize;
     let env_steps = lines(&run.join("episodes.jsonl"))
         .iter()

@@ -1,0 +1,210 @@
+//! `[learner]` and `[train]` of the config: which algorithm learns with which networks, and
+//! the schedule of a run. Plain data, read without libtorch (a policy file stores them).
+
+use std::path::PathBuf;
+
+use env::EnvKind;
+use policy::{CnnShape, InputShape};
+use serde::{Deserialize, Serialize};
+
+/// Which algorithm learns.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// Soft Actor-Critic: twin Q(x, a) critics on single transitions.
+    #[default]
+    Sac,
+    /// Real-Time Actor-Critic: state-value critics, the action being applied resampled (n = 1).
+    Rtac,
+    /// Delay-Correcting Actor-Critic: windows of K steps, the longest valid sub-trajectory.
+    Dcac,
+}
+
+impl Algorithm {
+    /// SAC, RTAC or DCAC.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Sac => "SAC",
+            Self::Rtac => "RTAC",
+            Self::Dcac => "DCAC",
+        }
+    }
+}
+
+impl std::str::FromStr for Algorithm {
+    type Err = String;
+    fn from_str(name: &str) -> Result<Self, String> {
+        match name {
+            "sac" => Ok(Self::Sac),
+            "rtac" => Ok(Self::Rtac),
+            "dcac" => Ok(Self::Dcac),
+            _ => Err(format!("unknown algorithm `{name}`: use sac, rtac or dcac")),
+        }
+    }
+}
+
+/// `[learner]` in the config; defaults are the DCAC paper's (DESIGN.md §7) except the entropy
+/// coefficient, fixed at 0.01. The paper's α = 1 suits its MuJoCo rewards, while a racing step
+/// earns about 0.15 (0.75 scaled). A learned α (from 0.2, target entropy −3) let the entropy
+/// fall to −8 and then pushed α up until each step's soft reward α·H + s·r turned negative:
+/// ending the episode became the best move, and the car learned to stop (two seeded runs,
+/// 20–30k steps in). With α fixed at 0.01 a step is always worth driving. The learning rate is
+/// 1e-4, not 3e-4: at 3e-4 the critics' error grew with every finish (the 500 of a scaled
+/// finish bonus) and the policy collapsed within 14k steps; at 1e-4 it got further first.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    pub algorithm: Algorithm,
+    pub learning_rate: f64,
+    /// Discount γ.
+    pub gamma: f64,
+    /// Polyak rate τ of the target critics.
+    pub tau: f64,
+    /// Rewards are multiplied by this before learning.
+    pub reward_scale: f64,
+    /// Entropy coefficient α; with `learn_alpha` its starting value.
+    pub alpha: f64,
+    /// Tune α to keep the policy's entropy near `target_entropy`.
+    pub learn_alpha: bool,
+    /// Entropy the learned α aims for (default: −action dimension).
+    pub target_entropy: Option<f64>,
+    /// Hidden layer widths of every network.
+    pub hidden: Vec<i64>,
+    /// The CNN each network puts before its hidden layers for the image pipeline.
+    pub cnn: CnnShape,
+    pub batch_size: usize,
+}
+
+impl LearnerConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.batch_size == 0 || self.hidden.iter().any(|&width| width <= 0) {
+            return Err("[learner] batch_size and every hidden width must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.tau) {
+            return Err(format!(
+                "[learner] gamma = {} and tau = {} must lie in [0, 1]",
+                self.gamma, self.tau
+            ));
+        }
+        if self.alpha <= 0.0 || self.learning_rate <= 0.0 {
+            return Err("[learner] alpha and learning_rate must be positive".into());
+        }
+        self.cnn.validate()
+    }
+
+    /// The networks this config builds for observations of `input`.
+    pub fn architecture(&self, input: InputShape) -> Architecture {
+        Architecture {
+            input,
+            hidden: self.hidden.clone(),
+            cnn: self.cnn.clone(),
+        }
+    }
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            algorithm: Algorithm::Sac,
+            learning_rate: 1e-4,
+            gamma: 0.99,
+            tau: 0.005,
+            reward_scale: 5.0,
+            alpha: 0.01,
+            learn_alpha: false,
+            target_entropy: None,
+            hidden: vec![256, 256],
+            cnn: CnnShape::default(),
+            batch_size: 256,
+        }
+    }
+}
+
+/// `[train]` in the config.
+#[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub env: EnvKind,
+    /// Wrap the env in DelayedEnv with the `[delays]` laws (for RTAC and DCAC).
+    pub delayed: bool,
+    /// The budget: training ends with the episode during which this many env steps are reached.
+    pub steps: usize,
+    /// Steps of uniformly random actions before the first update (the paper's 10,000 is
+    /// twice what the synthetic track needs).
+    pub start_steps: usize,
+    /// Gradient updates per environment step once training has started.
+    pub updates_per_step: f64,
+    /// Transitions the replay memory keeps.
+    pub memory_size: usize,
+    /// Env steps between evaluations (taken at the next episode end).
+    pub eval_every: usize,
+    /// Deterministic episodes per evaluation; the best evaluation's actor is the run's policy.
+    pub eval_episodes: usize,
+    /// Deterministic episodes of the final evaluation of the saved policy.
+    pub final_eval_episodes: usize,
+    /// Largest sideways offset (metres) and heading error (degrees) of the seeded starts of
+    /// evaluation laps on the synthetic track (and of `rtrl run`), so that they differ.
+    pub eval_start_lateral: f64,
+    pub eval_start_heading: f64,
+    /// Env steps between checkpoints (taken at the next episode end; also at the end).
+    pub checkpoint_every: usize,
+    /// Updates averaged into one line of `updates.jsonl`.
+    pub report_every: usize,
+    /// Recorded drives (sequence folders with telemetry, from `rtrl record --sim --frames` or
+    /// `rtrl capture --telemetry`) replayed into the replay memory before a run starts.
+    pub demonstrations: Vec<PathBuf>,
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.memory_size == 0 || self.report_every == 0 {
+            return Err("[train] memory_size and report_every must be positive".into());
+        }
+        if !(self.updates_per_step >= 0.0 && self.updates_per_step.is_finite()) {
+            return Err(format!(
+                "[train] updates_per_step = {} must be a number ≥ 0",
+                self.updates_per_step
+            ));
+        }
+        if self.eval_every == 0 || self.checkpoint_every == 0 {
+            return Err("[train] eval_every and checkpoint_every must be positive".into());
+        }
+        if !self.demonstrations.is_empty() && (self.env != EnvKind::Sim || self.delayed) {
+            return Err(
+                "[train] demonstrations are recorded drives of the racing env: they need \
+                 env = \"sim\" and no delays (a recording does not know its delays)"
+                    .into(),
+            );
+        }
+        Ok(())
+    }
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            env: EnvKind::Sim,
+            delayed: false,
+            steps: 60_000,
+            start_steps: 5_000,
+            updates_per_step: 1.0,
+            memory_size: 1_000_000,
+            eval_every: 5_000,
+            eval_episodes: 5,
+            final_eval_episodes: 10,
+            eval_start_lateral: 1.0,
+            eval_start_heading: 5.0,
+            checkpoint_every: 25_000,
+            report_every: 1_000,
+            demonstrations: Vec::new(),
+        }
+    }
+}
+
+/// What every network is built from: the input it reads, its hidden widths and its CNN.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Architecture {
+    pub input: InputShape,
+    pub hidden: Vec<i64>,
+    pub cnn: CnnShape,
+}

@@ -1,0 +1,242 @@
+//! What SAC, RTAC and DCAC share: their config, the `Learner` interface the training loop
+//! drives, and the parts every one of them has — a tanh-Gaussian actor, twin critics with
+//! Polyak-averaged targets, an entropy coefficient, their Adam optimisers and checkpoint state.
+
+use std::collections::HashMap;
+
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use tch::{Device, Kind, Tensor, nn};
+
+use super::adam::Adam;
+use super::memory::ReplayMemory;
+use super::model::Actor;
+use crate::config::{Architecture, LearnerConfig};
+use env::Observation;
+
+/// What one update did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct UpdateReport {
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha: f64,
+    /// −E[log π(a|x)] of the batch.
+    pub entropy: f64,
+}
+
+/// What the training loop needs of an algorithm.
+pub trait Learner {
+    fn config(&self) -> &LearnerConfig;
+    /// Steps the memory must hold before the first update.
+    fn min_memory(&self) -> usize;
+    /// One update from a batch it samples from `memory`.
+    fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport;
+    /// Its actor, critics, targets and α.
+    fn networks(&self) -> &dyn NetworkState;
+    fn networks_mut(&mut self) -> &mut dyn NetworkState;
+
+    /// The action for one observation: sampled while exploring, the mode when evaluating.
+    fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32> {
+        self.networks().act(observation, deterministic)
+    }
+    /// Every network, target, α and optimiser moment, named: what a checkpoint saves.
+    fn state(&self) -> Vec<(String, Tensor)> {
+        self.networks().state()
+    }
+    /// Restores [`Learner::state`]; names the first tensor that is missing or of another shape.
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        self.networks_mut().load_state(saved)
+    }
+    /// The actor's weights alone: what `rtrl run` needs.
+    fn policy_state(&self) -> Vec<(String, Tensor)> {
+        self.networks().policy_state()
+    }
+}
+
+/// What every learner's [`Networks`] offer, whatever their critics.
+pub trait NetworkState {
+    fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32>;
+    fn state(&self) -> Vec<(String, Tensor)>;
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String>;
+    fn policy_state(&self) -> Vec<(String, Tensor)>;
+}
+
+/// The entropy coefficient α = exp(log α), fixed or tuned (SAC, eq. 18).
+pub struct Entropy {
+    store: nn::VarStore,
+    log_alpha: Tensor,
+    optimizer: Adam,
+    /// The entropy H̄ a learned α aims for; none when α is fixed.
+    target: Option<f64>,
+}
+
+impl Entropy {
+    fn new(config: &LearnerConfig, action_dim: usize, device: Device) -> Self {
+        let store = nn::VarStore::new(device);
+        let log_alpha = store
+            .root()
+            .var("log_alpha", &[1], nn::Init::Const(config.alpha.ln()));
+        Self {
+            optimizer: Adam::new(&store, config.learning_rate),
+            target: config
+                .learn_alpha
+                .then(|| config.target_entropy.unwrap_or(-(action_dim as f64))),
+            store,
+            log_alpha,
+        }
+    }
+
+    /// α, outside the graph.
+    pub fn alpha(&self) -> Tensor {
+        self.log_alpha.detach().exp()
+    }
+
+    /// J(α) = E[−α (log π(ã|x) + H̄)], a step on log α   (SAC, eq. 18)
+    pub fn update(&mut self, log_prob: &Tensor) {
+        if let Some(target) = self.target {
+            let loss = -(&self.log_alpha * (log_prob.detach() + target)).mean(Kind::Float);
+            self.optimizer.backward_step(&loss);
+        }
+    }
+}
+
+/// An actor, twin critics of type `C` with their targets, and α, with their optimisers.
+pub struct Networks<C> {
+    pub device: Device,
+    actor_store: nn::VarStore,
+    pub actor: Actor,
+    pub actor_optimizer: Adam,
+    critic_store: nn::VarStore,
+    pub critics: [C; 2],
+    pub critic_optimizer: Adam,
+    target_store: nn::VarStore,
+    pub targets: [C; 2],
+    pub entropy: Entropy,
+}
+
+impl<C> Networks<C> {
+    /// `critic(path)` builds one critic under `path`.
+    pub fn new(
+        architecture: &Architecture,
+        action_dim: usize,
+        config: &LearnerConfig,
+        device: Device,
+        critic: impl Fn(&nn::Path) -> C,
+    ) -> Result<Self, tch::TchError> {
+        let actor_store = nn::VarStore::new(device);
+        let actor = Actor::new(
+            &(actor_store.root() / "actor"),
+            architecture,
+            action_dim as i64,
+        );
+        let twin = |store: &nn::VarStore| {
+            let root = store.root() / "critic";
+            [critic(&(&root / "q1")), critic(&(&root / "q2"))]
+        };
+        let critic_store = nn::VarStore::new(device);
+        let critics = twin(&critic_store);
+        let mut target_store = nn::VarStore::new(device);
+        let targets = twin(&target_store);
+        target_store.copy(&critic_store)?;
+        target_store.freeze();
+        Ok(Self {
+            device,
+            actor_optimizer: Adam::new(&actor_store, config.learning_rate),
+            critic_optimizer: Adam::new(&critic_store, config.learning_rate),
+            entropy: Entropy::new(config, action_dim, device),
+            actor_store,
+            actor,
+            critic_store,
+            critics,
+            target_store,
+            targets,
+        })
+    }
+
+    /// θ̄ ← τθ + (1 − τ)θ̄
+    pub fn polyak(&mut self, tau: f64) {
+        let live = self.critic_store.variables();
+        tch::no_grad(|| {
+            for (name, mut target) in self.target_store.variables() {
+                let source = &live[&name];
+                target.copy_(&(&target * (1.0 - tau) + source * tau));
+            }
+        });
+    }
+
+    fn stores(&self) -> [(&'static str, &nn::VarStore); 4] {
+        [
+            ("actor", &self.actor_store),
+            ("critic", &self.critic_store),
+            ("target", &self.target_store),
+            ("alpha", &self.entropy.store),
+        ]
+    }
+
+    fn optimizers_mut(&mut self) -> [(&'static str, &mut Adam); 3] {
+        [
+            ("actor", &mut self.actor_optimizer),
+            ("critic", &mut self.critic_optimizer),
+            ("alpha", &mut self.entropy.optimizer),
+        ]
+    }
+}
+
+impl<C> NetworkState for Networks<C> {
+    fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32> {
+        self.actor.act(observation, deterministic, self.device)
+    }
+
+    fn state(&self) -> Vec<(String, Tensor)> {
+        let mut state = Vec::new();
+        for (prefix, store) in self.stores() {
+            for (name, tensor) in store.variables() {
+                state.push((format!("{prefix}.{name}"), tensor));
+            }
+        }
+        for (prefix, optimizer) in [
+            ("actor", &self.actor_optimizer),
+            ("critic", &self.critic_optimizer),
+            ("alpha", &self.entropy.optimizer),
+        ] {
+            state.extend(optimizer.state(&format!("adam.{prefix}.")));
+        }
+        state
+    }
+
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+        for (prefix, store) in self.stores() {
+            load_store(store, &format!("{prefix}."), saved)?;
+        }
+        for (prefix, optimizer) in self.optimizers_mut() {
+            optimizer.load_state(&format!("adam.{prefix}."), saved)?;
+        }
+        Ok(())
+    }
+
+    fn policy_state(&self) -> Vec<(String, Tensor)> {
+        self.actor_store.variables().into_iter().collect()
+    }
+}
+
+/// Copies `saved[prefix + name]` into each variable of `store`; names the first tensor that is
+/// missing or of another shape.
+pub fn load_store(
+    store: &nn::VarStore,
+    prefix: &str,
+    saved: &HashMap<String, Tensor>,
+) -> Result<(), String> {
+    for (name, mut tensor) in store.variables() {
+        let key = format!("{prefix}{name}");
+        let value = saved.get(&key).ok_or_else(|| format!("{key} is missing"))?;
+        if value.size() != tensor.size() {
+            return Err(format!(
+                "{key} has shape {:?}, this network {:?}",
+                value.size(),
+                tensor.size()
+            ));
+        }
+        tch::no_grad(|| tensor.copy_(value));
+    }
+    Ok(())
+}

@@ -1,0 +1,271 @@
+//! What every way of training shares, whatever feeds it ([`Learning`]): the learner, its
+//! replay memory, the counters and schedule, and the run folder's checkpoint and policy files;
+//! and the update reports averaged for `updates.jsonl`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use env::{EnvError, ObservationSpace};
+use policy::{InputShape, POLICY_KEY, PolicyShape};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{self, CheckpointError, TensorFile};
+use crate::config::{LearnerConfig, TrainConfig};
+use crate::episode::Score;
+use crate::learner::{Learner, UpdateReport};
+use crate::memory::ReplayMemory;
+use crate::run_folder::{
+    COUNTERS_KEY, LATEST_POLICY_FILE, LEARNER_FILE, LEARNER_KEY, MEMORY_FILE, UpdateStats,
+};
+
+/// Progress counters, saved in checkpoints.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    pub env_steps: u64,
+    pub updates: u64,
+    /// Training episodes begun.
+    pub episodes: u64,
+    /// Fraction of an update owed by `updates_per_step` < 1.
+    pub owed_updates: f64,
+    pub wall_seconds: f64,
+    pub next_eval: u64,
+    pub next_checkpoint: u64,
+    /// The best evaluation so far, whose actor is the run's policy file.
+    pub best: Option<Score>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+}
+
+/// What every way of training shares, whatever feeds it: the learner, its replay memory, the
+/// counters and schedule, and the run folder's checkpoint and policy files. [`Trainer`] feeds
+/// it from an env in this process; the remote trainer from workers' samples.
+pub struct Learning {
+    pub(crate) learner: Box<dyn Learner>,
+    pub(crate) memory: ReplayMemory,
+    pub(crate) config: TrainConfig,
+    pub(crate) counters: Counters,
+    pub(crate) shape: PolicyShape,
+    /// The run folder: checkpoints, the policy and the reports go here.
+    pub(crate) dir: PathBuf,
+    /// Written into every checkpoint and policy file (the caller's config, for instance).
+    pub(crate) metadata: BTreeMap<String, String>,
+}
+
+impl Learning {
+    /// A new run in `dir` for observations of `space` and actions of `action_dim`.
+    pub fn new(
+        learner: Box<dyn Learner>,
+        space: &ObservationSpace,
+        action_dim: usize,
+        config: TrainConfig,
+        dir: &Path,
+        metadata: BTreeMap<String, String>,
+    ) -> Self {
+        let memory = ReplayMemory::new(config.memory_size, InputShape::from(space), action_dim);
+        let counters = Counters {
+            next_eval: config.eval_every as u64,
+            next_checkpoint: config.checkpoint_every as u64,
+            ..Counters::default()
+        };
+        let shape = PolicyShape {
+            observation_dim: space.float_len(),
+            images: space.images,
+            action_dim,
+            hidden: learner.config().hidden.clone(),
+            cnn: learner.config().cnn.clone(),
+        };
+        Self {
+            learner,
+            memory,
+            config,
+            counters,
+            shape,
+            dir: dir.into(),
+            metadata,
+        }
+    }
+
+    /// Loads the run saved in this folder (its learner, memory and counters) to continue it;
+    /// the learner must have the saved run's shapes. The budget and schedule stay this
+    /// config's.
+    pub fn resume(&mut self) -> Result<(), TrainError> {
+        let file = TensorFile::read(&self.dir.join(LEARNER_FILE))?;
+        let saved: LearnerConfig = parse_json(&file, LEARNER_KEY)?;
+        let ours = self.learner.config();
+        if (saved.algorithm, &saved.hidden) != (ours.algorithm, &ours.hidden) {
+            return Err(file
+                .mismatch(format!(
+                    "it holds {:?} networks with hidden layers {:?}, this config {:?} with {:?}",
+                    saved.algorithm, saved.hidden, ours.algorithm, ours.hidden
+                ))
+                .into());
+        }
+        self.counters = parse_json(&file, COUNTERS_KEY)?;
+        self.learner
+            .load_state(&file.tensors)
+            .map_err(|reason| file.mismatch(reason))?;
+        let memory = TensorFile::read(&self.dir.join(MEMORY_FILE))?;
+        self.memory
+            .load_state(&memory.tensors)
+            .map_err(|reason| memory.mismatch(reason))?;
+        let memory_counters: Counters = parse_json(&memory, COUNTERS_KEY)?;
+        if memory_counters != self.counters {
+            return Err(memory
+                .mismatch(format!(
+                    "saved at env step {}, the learner at {}: the checkpoint is from two runs",
+                    memory_counters.env_steps, self.counters.env_steps
+                ))
+                .into());
+        }
+        Ok(())
+    }
+
+    pub fn learner(&self) -> &dyn Learner {
+        self.learner.as_ref()
+    }
+
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    pub fn counters_mut(&mut self) -> &mut Counters {
+        &mut self.counters
+    }
+
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    pub fn memory(&self) -> &ReplayMemory {
+        &self.memory
+    }
+
+    pub fn memory_mut(&mut self) -> &mut ReplayMemory {
+        &mut self.memory
+    }
+
+    /// What the policy files of this run hold.
+    pub fn policy_shape(&self) -> &PolicyShape {
+        &self.shape
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Counts `steps` new env steps; once past `start_steps` with enough in memory, they owe
+    /// `updates_per_step` updates each, which are made, each reported to `on_update`.
+    pub fn learn_from(
+        &mut self,
+        steps: u64,
+        rng: &mut ChaCha8Rng,
+        mut on_update: impl FnMut(UpdateReport, &Counters),
+    ) {
+        self.counters.env_steps += steps;
+        if self.counters.env_steps <= self.config.start_steps as u64
+            || self.memory.len() < self.learner.min_memory()
+        {
+            return;
+        }
+        self.counters.owed_updates += self.config.updates_per_step * steps as f64;
+        while self.counters.owed_updates >= 1.0 {
+            let update = self.learner.update(&self.memory, rng);
+            self.counters.updates += 1;
+            self.counters.owed_updates -= 1.0;
+            on_update(update, &self.counters);
+        }
+    }
+
+    fn metadata_now(&self) -> BTreeMap<String, String> {
+        let mut metadata = self.metadata.clone();
+        let counters = serde_json::to_string(&self.counters).expect("plain data");
+        metadata.insert(COUNTERS_KEY.into(), counters);
+        metadata
+    }
+
+    /// The current actor, with its shape, as a policy file.
+    pub fn write_policy(&self, path: &Path) -> Result<(), CheckpointError> {
+        let mut metadata = self.metadata_now();
+        metadata.insert(
+            POLICY_KEY.into(),
+            serde_json::to_string(&self.shape).expect("plain data"),
+        );
+        checkpoint::write(path, &self.learner.policy_state(), metadata)
+    }
+
+    /// Writes the checkpoint: the latest actor, learner and memory, each atomically.
+    pub fn save(&self) -> Result<(), CheckpointError> {
+        self.write_policy(&self.dir.join(LATEST_POLICY_FILE))?;
+        let metadata = self.metadata_now();
+        let mut learner_metadata = metadata.clone();
+        learner_metadata.insert(
+            LEARNER_KEY.into(),
+            serde_json::to_string(self.learner.config()).expect("plain data"),
+        );
+        checkpoint::write(
+            &self.dir.join(LEARNER_FILE),
+            &self.learner.state(),
+            learner_metadata,
+        )?;
+        checkpoint::write(&self.dir.join(MEMORY_FILE), &self.memory.state(), metadata)
+    }
+}
+
+/// A metadata entry parsed from JSON, or a clear error.
+pub fn parse_json<T: serde::de::DeserializeOwned>(
+    file: &TensorFile,
+    key: &str,
+) -> Result<T, CheckpointError> {
+    serde_json::from_str(file.metadata(key)?)
+        .map_err(|e| file.mismatch(format!("its `{key}` entry does not parse: {e}")))
+}
+
+/// Update reports averaged `every` at a time, with the rates since the last mean.
+pub struct UpdateReports {
+    pending: Vec<UpdateReport>,
+    every: usize,
+    since: (Instant, u64, u64),
+}
+
+impl UpdateReports {
+    pub fn new(counters: &Counters, every: usize) -> Self {
+        Self {
+            pending: Vec::new(),
+            every: every.max(1),
+            since: (Instant::now(), counters.updates, counters.env_steps),
+        }
+    }
+
+    /// Adds one update's report; every `every` reports, their mean.
+    pub fn add(&mut self, report: UpdateReport, counters: &Counters) -> Option<UpdateStats> {
+        self.pending.push(report);
+        if self.pending.len() < self.every {
+            return None;
+        }
+        let reports = std::mem::take(&mut self.pending);
+        let n = reports.len() as f64;
+        let mean = |f: fn(&UpdateReport) -> f64| reports.iter().map(f).sum::<f64>() / n;
+        let seconds = self.since.0.elapsed().as_secs_f64().max(1e-9);
+        let stats = UpdateStats {
+            updates: counters.updates,
+            env_steps: counters.env_steps,
+            critic_loss: mean(|r| r.critic_loss),
+            actor_loss: mean(|r| r.actor_loss),
+            alpha: mean(|r| r.alpha),
+            entropy: mean(|r| r.entropy),
+            updates_per_second: (counters.updates - self.since.1) as f64 / seconds,
+            env_steps_per_second: (counters.env_steps - self.since.2) as f64 / seconds,
+            wall_seconds: counters.wall_seconds,
+        };
+        self.since = (Instant::now(), counters.updates, counters.env_steps);
+        Some(stats)
+    }
+}

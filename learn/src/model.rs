@@ -1,0 +1,292 @@
+//! The networks (DESIGN.md §7): an input encoder (the floats as they are, or a CNN over the
+//! image stack beside them), MLP bodies, the tanh-squashed Gaussian actor, the Q critics of SAC
+//! and the state-value critics of RTAC and DCAC. Every network has an encoder of its own.
+
+use env::Observation;
+use policy::{CNN_STRIDE, CnnShape, InputShape, LOG_STD_MAX, LOG_STD_MIN};
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
+
+use crate::config::Architecture;
+
+/// A batch of observations as the networks take them: floats `[…, floats]` and grey images
+/// `[…, depth, side, side]` as bytes (the encoder divides them by 256).
+#[derive(Debug)]
+pub struct Observations {
+    pub floats: Tensor,
+    pub images: Option<Tensor>,
+}
+
+impl Observations {
+    /// One observation of `shape` as a batch of one.
+    pub fn one(observation: &Observation, shape: &InputShape, device: Device) -> Self {
+        let images = shape.images.map(|images| {
+            let bytes = observation
+                .images
+                .as_deref()
+                .expect("an image observation has images");
+            let (depth, side) = (images.depth as i64, images.side as i64);
+            Tensor::from_slice(bytes)
+                .view([1, depth, side, side])
+                .to_device(device)
+        });
+        Self {
+            floats: Tensor::from_slice(&observation.floats)
+                .to_device(device)
+                .unsqueeze(0),
+            images,
+        }
+    }
+
+    pub fn shallow_clone(&self) -> Self {
+        self.with_floats(self.floats.shallow_clone())
+    }
+
+    /// The same observations with other floats (a DCAC state with resampled actions).
+    pub fn with_floats(&self, floats: Tensor) -> Self {
+        Self {
+            floats,
+            images: self.images.as_ref().map(Tensor::shallow_clone),
+        }
+    }
+
+    /// Entry `index` along the batch dimension `dim` of every part.
+    pub fn select(&self, dim: i64, index: i64) -> Self {
+        Self {
+            floats: self.floats.select(dim, index),
+            images: self.images.as_ref().map(|t| t.select(dim, index)),
+        }
+    }
+
+    pub fn detach(&self) -> Self {
+        Self {
+            floats: self.floats.detach(),
+            images: self.images.as_ref().map(Tensor::detach),
+        }
+    }
+}
+
+/// Features of an observation: its floats, after the CNN's features when it has images.
+#[derive(Debug)]
+pub struct Encoder {
+    cnn: Option<nn::Sequential>,
+    /// Features it produces.
+    pub width: i64,
+}
+
+impl Encoder {
+    pub fn new(path: &nn::Path, input: &InputShape, cnn: &CnnShape) -> Self {
+        let Some(images) = input.images else {
+            return Self {
+                cnn: None,
+                width: input.floats as i64,
+            };
+        };
+        let side = cnn
+            .output_side(images.side)
+            .expect("the CNN fits the images (checked by build_learner)");
+        let mut net = nn::seq();
+        let mut channels = images.depth as i64;
+        for (k, (&out, &kernel)) in cnn.channels.iter().zip(&cnn.kernels).enumerate() {
+            let conv = nn::ConvConfig {
+                stride: CNN_STRIDE as i64,
+                ..Default::default()
+            };
+            net = net
+                .add(nn::conv2d(
+                    path / format!("conv{k}"),
+                    channels,
+                    out,
+                    kernel,
+                    conv,
+                ))
+                .add_fn(|x| x.relu());
+            channels = out;
+        }
+        Self {
+            cnn: Some(net),
+            width: channels * side * side + input.floats as i64,
+        }
+    }
+
+    /// `[…, width]` features of observations with any leading dimensions.
+    pub fn forward(&self, x: &Observations) -> Tensor {
+        let (Some(cnn), Some(images)) = (&self.cnn, &x.images) else {
+            assert!(
+                self.cnn.is_none(),
+                "a network with a CNN was given observations without images"
+            );
+            return x.floats.shallow_clone();
+        };
+        let size = images.size();
+        let leading = &size[..size.len() - 3];
+        let pixels = images
+            .flatten(0, leading.len() as i64 - 1)
+            .to_kind(Kind::Float)
+            / 256.0;
+        let features = cnn.forward(&pixels).flatten(1, -1);
+        let features = features.view([leading, &[features.size()[1]]].concat().as_slice());
+        Tensor::cat(&[features, x.floats.shallow_clone()], -1)
+    }
+}
+
+/// The hidden layers `input → hidden…`, each followed by a ReLU, and their output width.
+fn hidden_layers(path: &nn::Path, input: i64, hidden: &[i64]) -> (nn::Sequential, i64) {
+    let mut net = nn::seq();
+    let mut width = input;
+    for (k, &size) in hidden.iter().enumerate() {
+        net = net
+            .add(nn::linear(
+                path / format!("hidden{k}"),
+                width,
+                size,
+                Default::default(),
+            ))
+            .add_fn(|x| x.relu());
+        width = size;
+    }
+    (net, width)
+}
+
+/// An encoder followed by hidden layers: the body every network starts with. `extra` floats
+/// (SAC's action) join the encoder's features.
+#[derive(Debug)]
+struct Body {
+    encoder: Encoder,
+    hidden: nn::Sequential,
+    width: i64,
+}
+
+impl Body {
+    fn new(path: &nn::Path, architecture: &Architecture, extra: i64) -> Self {
+        let encoder = Encoder::new(&(path / "encoder"), &architecture.input, &architecture.cnn);
+        let (hidden, width) = hidden_layers(path, encoder.width + extra, &architecture.hidden);
+        Self {
+            encoder,
+            hidden,
+            width,
+        }
+    }
+
+    fn forward(&self, x: &Observations, extra: Option<&Tensor>) -> Tensor {
+        let features = self.encoder.forward(x);
+        let features = match extra {
+            Some(extra) => Tensor::cat(&[&features, extra], -1),
+            None => features,
+        };
+        self.hidden.forward(&features)
+    }
+}
+
+/// π(a|s): a Gaussian over pre-squash actions u, squashed by tanh into [-1, 1].
+#[derive(Debug)]
+pub struct Actor {
+    input: InputShape,
+    body: Body,
+    mean: nn::Linear,
+    log_std: nn::Linear,
+}
+
+impl Actor {
+    pub fn new(path: &nn::Path, architecture: &Architecture, action: i64) -> Self {
+        let body = Body::new(&(path / "body"), architecture, 0);
+        Self {
+            input: architecture.input,
+            mean: nn::linear(path / "mean", body.width, action, Default::default()),
+            log_std: nn::linear(path / "log_std", body.width, action, Default::default()),
+            body,
+        }
+    }
+
+    fn gaussian(&self, observation: &Observations) -> (Tensor, Tensor) {
+        let features = self.body.forward(observation, None);
+        let log_std = self
+            .log_std
+            .forward(&features)
+            .clamp(f64::from(LOG_STD_MIN), f64::from(LOG_STD_MAX));
+        (self.mean.forward(&features), log_std)
+    }
+
+    /// A reparameterised sample a = tanh(μ + σε) and its log-probability
+    /// log π(a|s) = Σ [log N(u; μ, σ) − log(1 − tanh²u)] (SAC, Haarnoja et al. 2018, eq. 21),
+    /// with log(1 − tanh²u) = 2(log 2 − u − softplus(−2u)) for numerical stability.
+    pub fn sample(&self, observation: &Observations) -> (Tensor, Tensor) {
+        let (mean, log_std) = self.gaussian(observation);
+        let noise = mean.randn_like();
+        let u = &mean + log_std.exp() * &noise;
+        let gaussian_log_prob: Tensor =
+            noise.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        let squash_correction: Tensor =
+            (std::f64::consts::LN_2 - &u - (&u * -2.0).softplus()) * 2.0;
+        let log_prob =
+            (gaussian_log_prob - squash_correction).sum_dim_intlist(-1, false, Kind::Float);
+        (u.tanh(), log_prob)
+    }
+
+    /// The policy's mode, tanh(μ): what evaluation and `rtrl run` drive with.
+    pub fn deterministic(&self, observation: &Observations) -> Tensor {
+        self.gaussian(observation).0.tanh()
+    }
+
+    /// The action for one observation, sampled or the mode.
+    pub fn act(&self, observation: &Observation, deterministic: bool, device: Device) -> Vec<f32> {
+        tch::no_grad(|| {
+            let input = Observations::one(observation, &self.input, device);
+            let action = if deterministic {
+                self.deterministic(&input)
+            } else {
+                self.sample(&input).0
+            };
+            Vec::<f32>::try_from(action.squeeze_dim(0).to_device(Device::Cpu))
+                .expect("a float action vector")
+        })
+    }
+}
+
+/// Q(s, a): the observation's features and the action side by side, through an MLP.
+#[derive(Debug)]
+pub struct QCritic {
+    body: Body,
+    out: nn::Linear,
+}
+
+impl QCritic {
+    pub fn new(path: &nn::Path, architecture: &Architecture, action: i64) -> Self {
+        let body = Body::new(path, architecture, action);
+        Self {
+            out: nn::linear(path / "out", body.width, 1, Default::default()),
+            body,
+        }
+    }
+
+    /// Q(s, a), shape `[batch]`.
+    pub fn forward(&self, observation: &Observations, action: &Tensor) -> Tensor {
+        self.out
+            .forward(&self.body.forward(observation, Some(action)))
+            .squeeze_dim(-1)
+    }
+}
+
+/// V(x): the (augmented) observation's features through an MLP, for RTAC and DCAC.
+#[derive(Debug)]
+pub struct VCritic {
+    body: Body,
+    out: nn::Linear,
+}
+
+impl VCritic {
+    pub fn new(path: &nn::Path, architecture: &Architecture) -> Self {
+        let body = Body::new(path, architecture, 0);
+        Self {
+            out: nn::linear(path / "out", body.width, 1, Default::default()),
+            body,
+        }
+    }
+
+    /// V(x) over any leading dimensions: `[…]`.
+    pub fn forward(&self, observation: &Observations) -> Tensor {
+        self.out
+            .forward(&self.body.forward(observation, None))
+            .squeeze_dim(-1)
+    }
+}

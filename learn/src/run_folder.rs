@@ -1,0 +1,471 @@
+//! The run folder, in one place: every file a training run writes, its format, and the
+//! metadata keys of its tensor files. `rtrl train`, `rtrl trainer`, `rtrl train --live`,
+//! `rtrl run` and `rtrl plot` all read and write runs through this module, with or without
+//! libtorch.
+//!
+//! ```text
+//! runs/sac-classic-seed0/
+//!   config.toml           the run's effective config (written once the run can start)
+//!   episodes.jsonl        one EpisodeReport per line: training episodes and evaluations
+//!   updates.jsonl         one UpdateStats per line: the mean of `report_every` updates
+//!   best_lap.json         BestLap: the fastest evaluation lap and the car's line
+//!   summary.json          LapSummary: the final evaluation of the saved policy
+//!   live.json             live runs: the loop's timing and what the worker drove
+//!   policy.safetensors    the best evaluation's actor (metadata: rtrl.policy, rtrl.config)
+//!   checkpoint/           the latest actor, learner (rtrl.learner) and replay memory, each
+//!                         with rtrl.counters
+//! ```
+
+use std::fmt;
+use std::fs::{self, File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use env::LoopReport;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use tracks::{Autopilot, CarParams, Track, World};
+
+use crate::config::Algorithm;
+use crate::episode::{EpisodeReport, Evaluation, Score};
+
+pub use policy::POLICY_KEY;
+
+/// The run's effective config; its presence marks a folder as a run.
+pub const CONFIG_FILE: &str = "config.toml";
+pub const EPISODES_FILE: &str = "episodes.jsonl";
+pub const UPDATES_FILE: &str = "updates.jsonl";
+pub const BEST_LAP_FILE: &str = "best_lap.json";
+pub const SUMMARY_FILE: &str = "summary.json";
+pub const LIVE_FILE: &str = "live.json";
+/// The best evaluated actor: what `rtrl run --policy RUN` drives.
+pub const POLICY_FILE: &str = "policy.safetensors";
+/// The checkpoint: the latest actor, learner and memory.
+pub const LATEST_POLICY_FILE: &str = "checkpoint/policy.safetensors";
+pub const LEARNER_FILE: &str = "checkpoint/learner.safetensors";
+pub const MEMORY_FILE: &str = "checkpoint/memory.safetensors";
+/// Metadata of every tensor file: the run's config (TOML).
+pub const CONFIG_KEY: &str = "rtrl.config";
+/// Metadata of checkpoint files: the progress counters (JSON).
+pub const COUNTERS_KEY: &str = "rtrl.counters";
+/// Metadata of the learner file: its `[learner]` config (JSON).
+pub const LEARNER_KEY: &str = "rtrl.learner";
+
+/// What reading or writing a run folder fails with.
+#[derive(Debug, thiserror::Error)]
+pub enum RunFolderError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path} line {line} does not parse: {reason}")]
+    Parse {
+        path: PathBuf,
+        line: usize,
+        reason: String,
+    },
+    #[error("{0} already holds a run: continue it with --resume, or choose another --out")]
+    Taken(PathBuf),
+}
+
+fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> RunFolderError + '_ {
+    move |source| RunFolderError::Io {
+        path: path.into(),
+        source,
+    }
+}
+
+/// Write to `path.partial`, fsync, rename over `path`, fsync the folder.
+pub fn write_atomically(path: &Path, contents: &[u8]) -> Result<(), RunFolderError> {
+    let io = |source| RunFolderError::Io {
+        path: path.into(),
+        source,
+    };
+    let folder = match path.parent() {
+        Some(folder) if !folder.as_os_str().is_empty() => folder,
+        _ => Path::new("."),
+    };
+    fs::create_dir_all(folder).map_err(io)?;
+    let mut partial = path.as_os_str().to_owned();
+    partial.push(".partial");
+    let partial = PathBuf::from(partial);
+    let mut file = File::create(&partial).map_err(io)?;
+    file.write_all(contents).map_err(io)?;
+    file.sync_all().map_err(io)?;
+    drop(file);
+    fs::rename(&partial, path).map_err(io)?;
+    File::open(folder)
+        .and_then(|dir| dir.sync_all())
+        .map_err(io)
+}
+
+/// `value` as pretty JSON in `path`, atomically.
+pub fn write_json(path: &Path, value: &impl Serialize) -> Result<(), RunFolderError> {
+    let text = serde_json::to_string_pretty(value).expect("plain data");
+    write_atomically(path, text.as_bytes())
+}
+
+/// `ALGORITHM-WORLD[-delayed]-seedSEED`: the name of a new run's folder under `runs/`.
+pub fn run_name(algorithm: Algorithm, world: &str, delayed: bool, seed: u64) -> String {
+    let delayed = if delayed { "-delayed" } else { "" };
+    format!(
+        "{}-{world}{delayed}-seed{seed}",
+        algorithm.name().to_lowercase()
+    )
+}
+
+/// `out` if it holds no run yet, or `runs/NAME` with `-2`, `-3`… when taken.
+pub fn new_run_folder(out: Option<&Path>, name: &str) -> Result<PathBuf, RunFolderError> {
+    if let Some(out) = out {
+        if out.join(CONFIG_FILE).exists() {
+            return Err(RunFolderError::Taken(out.into()));
+        }
+        return Ok(out.into());
+    }
+    let base = format!("runs/{name}");
+    let mut dir = PathBuf::from(&base);
+    let mut k = 2;
+    while dir.exists() {
+        dir = PathBuf::from(format!("{base}-{k}"));
+        k += 1;
+    }
+    Ok(dir)
+}
+
+/// The mean of the updates since the last report, with the rates since then: a line of
+/// `updates.jsonl`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    pub updates: u64,
+    pub env_steps: u64,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha: f64,
+    pub entropy: f64,
+    pub updates_per_second: f64,
+    pub env_steps_per_second: f64,
+    pub wall_seconds: f64,
+}
+
+/// What a training loop tells its caller, and what the run folder records.
+pub enum TrainEvent<'a> {
+    Episode(&'a EpisodeReport),
+    Evaluation(&'a [Evaluation]),
+    Updates(&'a UpdateStats),
+    Checkpoint(&'a Path),
+    /// A better evaluation: its actor is now the run's policy file.
+    BestPolicy(&'a Score),
+}
+
+/// The fastest evaluation lap of a run (`best_lap.json`): its time and the car's
+/// ground-plane line.
+#[derive(Debug, Serialize, Deserialize)]
+pub struct BestLap {
+    pub lap_time: f64,
+    pub env_steps: u64,
+    /// `[x, z]` world metres, one per step.
+    pub positions: Vec<[f64; 2]>,
+}
+
+/// Laps driven by a fixed policy (`summary.json`, and what `rtrl run` prints).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LapSummary {
+    pub track: String,
+    pub laps: usize,
+    /// Mean return of the episodes.
+    pub mean_return: f64,
+    pub finished: usize,
+    /// Mean lap time of the finished laps, seconds.
+    pub mean_lap_time: Option<f64>,
+    pub best_lap_time: Option<f64>,
+    /// The track's limit lap time (grip-limited speed profile), seconds: synthetic tracks.
+    pub limit_lap_time: Option<f64>,
+    /// mean_lap_time / limit_lap_time.
+    pub limit_ratio: Option<f64>,
+    /// Seconds of training until the first finished episode (training runs only).
+    pub first_finish_seconds: Option<f64>,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub wall_seconds: f64,
+    /// The live loop's timing (live runs only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub live_loop: Option<LoopReport>,
+}
+
+impl LapSummary {
+    /// The laps of `reports` on `track` (a synthetic track's name gives its limit lap).
+    pub fn new(track: &str, reports: &[EpisodeReport]) -> Self {
+        let laps: Vec<f64> = reports
+            .iter()
+            .filter_map(|r| r.lap_time.filter(|_| r.finished))
+            .collect();
+        let limit_lap_time = limit_lap_time(track);
+        let mean = (!laps.is_empty()).then(|| laps.iter().sum::<f64>() / laps.len() as f64);
+        Self {
+            track: track.into(),
+            laps: reports.len(),
+            mean_return: reports.iter().map(|r| r.episode_return).sum::<f64>()
+                / reports.len().max(1) as f64,
+            finished: laps.len(),
+            mean_lap_time: mean,
+            best_lap_time: laps.iter().copied().reduce(f64::min),
+            limit_lap_time,
+            limit_ratio: mean.zip(limit_lap_time).map(|(m, limit)| m / limit),
+            ..Self::default()
+        }
+    }
+}
+
+impl fmt::Display for LapSummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let Some(mean) = self.mean_lap_time else {
+            return write!(
+                f,
+                "{} episodes of {}, mean return {:.1}, none finished",
+                self.laps, self.track, self.mean_return
+            );
+        };
+        write!(
+            f,
+            "{}/{} laps of {} finished, mean {mean:.2} s, best {:.2} s",
+            self.finished,
+            self.laps,
+            self.track,
+            self.best_lap_time.unwrap_or(mean)
+        )?;
+        if let Some((ratio, limit)) = self.limit_ratio.zip(self.limit_lap_time) {
+            write!(f, "; mean = {ratio:.3} × the limit lap ({limit:.2} s)")?;
+        }
+        Ok(())
+    }
+}
+
+/// The grip-limited lap time of a synthetic track (`rtrl sim --info`); none for a game map.
+pub fn limit_lap_time(track: &str) -> Option<f64> {
+    let track = Arc::new(Track::find(track).ok()?);
+    Some(
+        Autopilot::new(&World::new(track, CarParams::default()))
+            .profile()
+            .lap_time,
+    )
+}
+
+/// Every line of a JSON-lines report of the run (`episodes.jsonl`, `updates.jsonl`).
+pub fn read_jsonl<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, RunFolderError> {
+    let text = fs::read_to_string(path).map_err(io_error(path))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, line)| !line.trim().is_empty())
+        .map(|(k, line)| {
+            serde_json::from_str(line).map_err(|e| RunFolderError::Parse {
+                path: path.into(),
+                line: k + 1,
+                reason: e.to_string(),
+            })
+        })
+        .collect()
+}
+
+/// The run's best lap, if it finished one.
+pub fn read_best_lap(dir: &Path) -> Result<Option<BestLap>, RunFolderError> {
+    let path = dir.join(BEST_LAP_FILE);
+    let Ok(text) = fs::read_to_string(&path) else {
+        return Ok(None);
+    };
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| RunFolderError::Parse {
+            path,
+            line: 1,
+            reason: e.to_string(),
+        })
+}
+
+fn append(path: &Path) -> Result<BufWriter<File>, RunFolderError> {
+    let file = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(io_error(path))?;
+    Ok(BufWriter::new(file))
+}
+
+/// The writer of a run's reports: `episodes.jsonl`, `updates.jsonl` and `best_lap.json`,
+/// appended to when a run is resumed.
+pub struct RunLog {
+    dir: PathBuf,
+    episodes: BufWriter<File>,
+    updates: BufWriter<File>,
+    first_finish_seconds: Option<f64>,
+    best_lap: Option<f64>,
+}
+
+impl RunLog {
+    pub fn open(dir: &Path) -> Result<Self, RunFolderError> {
+        fs::create_dir_all(dir).map_err(io_error(dir))?;
+        let best_lap = read_best_lap(dir).ok().flatten().map(|lap| lap.lap_time);
+        // A resumed run keeps its first finish.
+        let first_finish_seconds = read_jsonl::<EpisodeReport>(&dir.join(EPISODES_FILE))
+            .unwrap_or_default()
+            .into_iter()
+            .find(|report| report.finished && !report.evaluation)
+            .map(|report| report.wall_seconds);
+        Ok(Self {
+            episodes: append(&dir.join(EPISODES_FILE))?,
+            updates: append(&dir.join(UPDATES_FILE))?,
+            dir: dir.into(),
+            first_finish_seconds,
+            best_lap,
+        })
+    }
+
+    /// Seconds of training until the first finished training episode.
+    pub fn first_finish_seconds(&self) -> Option<f64> {
+        self.first_finish_seconds
+    }
+
+    /// The fastest finished evaluation lap so far, seconds.
+    pub fn best_lap(&self) -> Option<f64> {
+        self.best_lap
+    }
+
+    pub fn record(&mut self, event: &TrainEvent<'_>) -> Result<(), RunFolderError> {
+        let episodes_path = self.dir.join(EPISODES_FILE);
+        let updates_path = self.dir.join(UPDATES_FILE);
+        match event {
+            TrainEvent::Episode(report) => {
+                self.write_line(&episodes_path, report, true)?;
+                if report.finished && self.first_finish_seconds.is_none() {
+                    self.first_finish_seconds = Some(report.wall_seconds);
+                }
+            }
+            TrainEvent::Evaluation(evaluations) => {
+                for evaluation in evaluations.iter() {
+                    self.write_line(&episodes_path, &evaluation.report, true)?;
+                }
+                self.keep_best_lap(evaluations)?;
+            }
+            TrainEvent::Updates(stats) => self.write_line(&updates_path, stats, false)?,
+            TrainEvent::Checkpoint(_) => {
+                self.episodes.flush().map_err(io_error(&episodes_path))?;
+                self.updates.flush().map_err(io_error(&updates_path))?;
+            }
+            TrainEvent::BestPolicy(_) => {}
+        }
+        Ok(())
+    }
+
+    /// One JSON line into `episodes.jsonl` (`episodes`) or `updates.jsonl`; episodes are
+    /// flushed at once, updates at the next checkpoint.
+    fn write_line(
+        &mut self,
+        path: &Path,
+        value: &impl Serialize,
+        episodes: bool,
+    ) -> Result<(), RunFolderError> {
+        let line = serde_json::to_string(value).expect("plain data");
+        let writer = if episodes {
+            &mut self.episodes
+        } else {
+            &mut self.updates
+        };
+        writeln!(writer, "{line}").map_err(io_error(path))?;
+        if episodes {
+            writer.flush().map_err(io_error(path))?;
+        }
+        Ok(())
+    }
+
+    /// Keeps the fastest finished evaluation lap's line for `rtrl plot`.
+    fn keep_best_lap(&mut self, evaluations: &[Evaluation]) -> Result<(), RunFolderError> {
+        for evaluation in evaluations {
+            let r = &evaluation.report;
+            let Some(lap) = r.lap_time.filter(|_| r.finished) else {
+                continue;
+            };
+            if self.best_lap.is_none_or(|best| lap < best) {
+                self.best_lap = Some(lap);
+                let best = BestLap {
+                    lap_time: lap,
+                    env_steps: r.env_steps,
+                    positions: evaluation.positions.iter().map(|p| [p[0], p[2]]).collect(),
+                };
+                write_json(&self.dir.join(BEST_LAP_FILE), &best)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(episode: u64, finished: bool, lap_time: Option<f64>) -> EpisodeReport {
+        EpisodeReport {
+            episode,
+            env_steps: 100 * (episode + 1),
+            episode_return: 1.5,
+            length: 100,
+            finished,
+            lap_time,
+            wall_seconds: 10.0 * (episode + 1) as f64,
+            ..EpisodeReport::default()
+        }
+    }
+
+    #[test]
+    fn a_run_log_reopened_keeps_its_first_finish_and_best_lap() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut log = RunLog::open(dir.path()).unwrap();
+        log.record(&TrainEvent::Episode(&episode(0, false, None)))
+            .unwrap();
+        log.record(&TrainEvent::Episode(&episode(1, true, Some(30.0))))
+            .unwrap();
+        let evaluation = Evaluation {
+            report: episode(2, true, Some(28.5)),
+            positions: vec![[1.0, 0.0, 2.0], [3.0, 0.0, 4.0]],
+        };
+        log.record(&TrainEvent::Evaluation(std::slice::from_ref(&evaluation)))
+            .unwrap();
+        drop(log);
+
+        let reopened = RunLog::open(dir.path()).unwrap();
+        assert_eq!(reopened.first_finish_seconds(), Some(20.0));
+        assert_eq!(reopened.best_lap(), Some(28.5));
+        let best = read_best_lap(dir.path()).unwrap().unwrap();
+        assert_eq!(best.positions, vec![[1.0, 2.0], [3.0, 4.0]]);
+        let lines: Vec<EpisodeReport> = read_jsonl(&dir.path().join(EPISODES_FILE)).unwrap();
+        assert_eq!(lines.len(), 3);
+    }
+
+    #[test]
+    fn a_corrupt_report_line_is_named_by_file_and_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(EPISODES_FILE);
+        fs::write(&path, "{\"episode\": 0}\nnot json\n").unwrap();
+        let error = read_jsonl::<serde_json::Value>(&path)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("episodes.jsonl line 2"), "{error}");
+    }
+
+    #[test]
+    fn a_folder_holding_a_run_is_not_taken_again() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(new_run_folder(Some(dir.path()), "x").unwrap(), dir.path());
+        write_atomically(&dir.path().join(CONFIG_FILE), b"seed = 0\n").unwrap();
+        let error = new_run_folder(Some(dir.path()), "x").unwrap_err();
+        assert!(matches!(error, RunFolderError::Taken(_)), "{error}");
+    }
+
+    #[test]
+    fn run_names_say_algorithm_world_delays_and_seed() {
+        assert_eq!(
+            run_name(Algorithm::Dcac, "oval", true, 3),
+            "dcac-oval-delayed-seed3"
+        );
+    }
+}

@@ -1,0 +1,106 @@
+//! Soft Actor-Critic (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications"):
+//! twin Q critics with Polyak-averaged targets, a tanh-Gaussian actor, and a fixed or learned
+//! entropy coefficient α.
+
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor};
+
+use super::learner::{Learner, NetworkState, Networks, UpdateReport};
+use super::memory::{Batch, ReplayMemory};
+use super::model::{Observations, QCritic};
+use crate::config::LearnerConfig;
+use policy::InputShape;
+
+pub struct Sac {
+    config: LearnerConfig,
+    nets: Networks<QCritic>,
+}
+
+impl Sac {
+    pub fn new(
+        input: InputShape,
+        action_dim: usize,
+        config: LearnerConfig,
+        device: Device,
+    ) -> Result<Self, tch::TchError> {
+        let architecture = config.architecture(input);
+        let nets = Networks::new(&architecture, action_dim, &config, device, |path| {
+            QCritic::new(path, &architecture, action_dim as i64)
+        })?;
+        Ok(Self { config, nets })
+    }
+
+    pub fn device(&self) -> Device {
+        self.nets.device
+    }
+
+    /// min_j Q_j(s, a) of a pair of critics.
+    fn min_q(critics: &[QCritic; 2], observation: &Observations, action: &Tensor) -> Tensor {
+        critics[0]
+            .forward(observation, action)
+            .minimum(&critics[1].forward(observation, action))
+    }
+
+    /// One gradient step of the critics, the actor and α, then the targets' Polyak step.
+    pub fn update_on(&mut self, batch: &Batch) -> UpdateReport {
+        let nets = &mut self.nets;
+        let alpha = nets.entropy.alpha();
+        let c = &self.config;
+        // y = s·r + γ(1 − d)(min_j Q̄_j(s′, a′) − α log π(a′|s′)), a′ ~ π(·|s′)   (eq. 3, 5)
+        let target = tch::no_grad(|| {
+            let (next_action, next_log_prob) = nets.actor.sample(&batch.next_observations);
+            let next_q = Self::min_q(&nets.targets, &batch.next_observations, &next_action);
+            c.reward_scale * &batch.rewards
+                + c.gamma * (1.0 - &batch.terminals) * (next_q - &alpha * next_log_prob)
+        });
+        // J_Q = Σ_j ½ E[(Q_j(s, a) − y)²]   (eq. 5)
+        let critic_loss = nets
+            .critics
+            .iter()
+            .map(|q| {
+                0.5 * (q.forward(&batch.observations, &batch.actions) - &target)
+                    .square()
+                    .mean(Kind::Float)
+            })
+            .reduce(|sum, loss| sum + loss)
+            .expect("two critics");
+        nets.critic_optimizer.backward_step(&critic_loss);
+
+        // J_π = E[α log π(ã|s) − min_j Q_j(s, ã)], ã ~ π(·|s) reparameterised   (eq. 7)
+        let (action, log_prob) = nets.actor.sample(&batch.observations);
+        let q = Self::min_q(&nets.critics, &batch.observations, &action);
+        let actor_loss = (&alpha * &log_prob - q).mean(Kind::Float);
+        nets.actor_optimizer.backward_step(&actor_loss);
+        nets.entropy.update(&log_prob);
+        nets.polyak(c.tau);
+        UpdateReport {
+            critic_loss: critic_loss.double_value(&[]),
+            actor_loss: actor_loss.double_value(&[]),
+            alpha: alpha.double_value(&[0]),
+            entropy: -log_prob.mean(Kind::Float).double_value(&[]),
+        }
+    }
+}
+
+impl Learner for Sac {
+    fn config(&self) -> &LearnerConfig {
+        &self.config
+    }
+
+    fn min_memory(&self) -> usize {
+        1
+    }
+
+    fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport {
+        let batch = memory.sample(self.config.batch_size, rng, self.device());
+        self.update_on(&batch)
+    }
+
+    fn networks(&self) -> &dyn NetworkState {
+        &self.nets
+    }
+
+    fn networks_mut(&mut self) -> &mut dyn NetworkState {
+        &mut self.nets
+    }
+}

@@ -1,0 +1,78 @@
+//! DCAC learns the pendulum swing-up under random delays (actions 1–3 steps late, observations
+//! 0–2 steps old), seeded, on CPU, within 10,000 environment steps.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::AtomicBool;
+
+use env::{DelayConfig, DelayLaw, DelayedEnv, Env, Pendulum};
+use learn::{Algorithm, LearnerConfig, TrainConfig, TrainEvent, Trainer, build_learner};
+use tch::Device;
+
+fn delayed(seed: u64) -> DelayedEnv<Pendulum> {
+    let config = DelayConfig {
+        observation: DelayLaw::Uniform { low: 0, high: 2 },
+        action: DelayLaw::Uniform { low: 1, high: 3 },
+        one_hot: true,
+    };
+    DelayedEnv::new(Pendulum::new(200, seed), config, seed).unwrap()
+}
+
+#[test]
+fn dcac_swings_the_delayed_pendulum_up_within_10000_steps() {
+    tch::manual_seed(1);
+    let env = delayed(1);
+    let config = LearnerConfig {
+        algorithm: Algorithm::Dcac,
+        learning_rate: 1e-3,
+        reward_scale: 1.0,
+        alpha: 0.2,
+        learn_alpha: true,
+        hidden: vec![64, 64],
+        batch_size: 128,
+        ..LearnerConfig::default()
+    };
+    let learner = build_learner(
+        &env.observation_space(),
+        env.action_space().dim,
+        config,
+        Device::Cpu,
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let training = TrainConfig {
+        steps: 10_000,
+        start_steps: 1_000,
+        eval_every: 1_000_000,
+        ..TrainConfig::default()
+    };
+    let mut trainer = Trainer::new(
+        env,
+        delayed(2),
+        learner,
+        training,
+        1,
+        dir.path(),
+        BTreeMap::new(),
+    )
+    .unwrap();
+    let mut first = Vec::new();
+    trainer
+        .run(&AtomicBool::new(false), |event| {
+            if let TrainEvent::Episode(e) = event {
+                first.push(e.episode_return);
+            }
+        })
+        .unwrap();
+    let evaluations = trainer.evaluate(10).unwrap();
+    let mean = evaluations
+        .iter()
+        .map(|e| e.report.episode_return)
+        .sum::<f64>()
+        / 10.0;
+    let random = first[..5].iter().sum::<f64>() / 5.0;
+    eprintln!("delayed pendulum, DCAC: first episodes {random:.0}, evaluation mean {mean:.0}");
+    assert!(
+        mean >= -300.0,
+        "mean evaluation return {mean:.0} (random play ≈ {random:.0})"
+    );
+}

@@ -1,0 +1,144 @@
+//! SAC on the pendulum: it learns the swing-up within 20,000 seeded steps on CPU, and a run
+//! resumed from a checkpoint continues exactly as the uninterrupted run.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+use std::sync::Mutex;
+use std::sync::atomic::AtomicBool;
+
+use env::{Env, Pendulum};
+use learn::{
+    Learner, LearnerConfig, Sac, TrainConfig, TrainEvent, Trainer, evaluate,
+    run_folder::POLICY_FILE,
+};
+use policy::{InputShape, PolicyFile};
+use tch::{Device, Tensor};
+
+/// libtorch's random generator is one per process: the tests take turns.
+static TORCH_RNG: Mutex<()> = Mutex::new(());
+
+/// Fresh, seeded networks.
+fn sac(hidden: Vec<i64>) -> Box<dyn Learner> {
+    tch::manual_seed(7);
+    let env = Pendulum::new(200, 0);
+    let config = LearnerConfig {
+        learning_rate: 1e-3,
+        reward_scale: 1.0,
+        alpha: 0.2,
+        learn_alpha: true,
+        hidden,
+        ..LearnerConfig::default()
+    };
+    Box::new(
+        Sac::new(
+            InputShape::from(&env.observation_space()),
+            env.action_space().dim,
+            config,
+            Device::Cpu,
+        )
+        .unwrap(),
+    )
+}
+
+fn trainer(dir: &Path, hidden: Vec<i64>, config: &TrainConfig) -> Trainer<Pendulum> {
+    Trainer::new(
+        Pendulum::new(200, 1),
+        Pendulum::new(200, 2),
+        sac(hidden),
+        config.clone(),
+        1,
+        dir,
+        BTreeMap::from([("note".to_string(), "test".to_string())]),
+    )
+    .unwrap()
+}
+
+#[test]
+fn sac_swings_the_pendulum_up_within_20000_steps() {
+    let _turn = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let config = TrainConfig {
+        steps: 20_000,
+        start_steps: 1_000,
+        eval_every: 1_000_000,
+        ..TrainConfig::default()
+    };
+    let mut trainer = trainer(dir.path(), vec![64, 64], &config);
+    let mut returns = Vec::new();
+    trainer
+        .run(&AtomicBool::new(false), |event| {
+            if let TrainEvent::Episode(episode) = event {
+                returns.push(episode.episode_return);
+            }
+        })
+        .unwrap();
+    assert_eq!(returns.len(), 100, "200-step episodes");
+    // The saved policy, loaded on its own without libtorch, drives the evaluation.
+    let file = PolicyFile::read(&dir.path().join(POLICY_FILE)).unwrap();
+    assert_eq!(file.metadata("note").unwrap(), "test");
+    let policy = file.policy;
+    let mut evaluation = Pendulum::new(200, 99);
+    let mean: f64 = (0..10)
+        .map(|k| {
+            evaluate(&mut evaluation, |o| policy.act(o), Some(100 + k))
+                .unwrap()
+                .report
+                .episode_return
+        })
+        .sum::<f64>()
+        / 10.0;
+    let first: f64 = returns[..5].iter().sum::<f64>() / 5.0;
+    eprintln!("pendulum: first episodes {first:.0}, evaluation mean {mean:.0}");
+    assert!(
+        mean >= -300.0,
+        "mean evaluation return {mean:.0} (random play ≈ {first:.0})"
+    );
+}
+
+fn state(trainer: &Trainer<Pendulum>) -> HashMap<String, Tensor> {
+    trainer.learner().state().into_iter().collect()
+}
+
+#[test]
+fn a_resumed_run_makes_exactly_the_updates_of_the_uninterrupted_one() {
+    let _turn = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let config = |steps| TrainConfig {
+        steps,
+        start_steps: 100,
+        checkpoint_every: 400,
+        eval_every: 1_000_000,
+        ..TrainConfig::default()
+    };
+    let straight = tempfile::tempdir().unwrap();
+    let mut whole = trainer(straight.path(), vec![32, 32], &config(600));
+    whole.run(&AtomicBool::new(false), |_| {}).unwrap();
+
+    let interrupted = tempfile::tempdir().unwrap();
+    let mut first = trainer(interrupted.path(), vec![32, 32], &config(400));
+    first.run(&AtomicBool::new(false), |_| {}).unwrap();
+    assert_eq!(first.counters().env_steps, 400);
+    drop(first);
+    let mut resumed = trainer(interrupted.path(), vec![32, 32], &config(600))
+        .resume()
+        .unwrap();
+    assert_eq!(resumed.counters().updates, 300);
+    resumed.run(&AtomicBool::new(false), |_| {}).unwrap();
+
+    let (a, b) = (state(&whole), state(&resumed));
+    assert_eq!(a.len(), b.len());
+    assert_eq!(resumed.counters().updates, whole.counters().updates);
+    for (name, tensor) in &a {
+        assert!(tensor.equal(&b[name]), "{name} differs after resuming");
+    }
+
+    // Another network shape, and a damaged file, are refused with the reason.
+    let wrong = trainer(interrupted.path(), vec![16], &config(600)).resume();
+    let message = wrong.err().unwrap().to_string();
+    assert!(message.contains("hidden layers [32, 32]"), "{message}");
+    let learner = interrupted.path().join("checkpoint/learner.safetensors");
+    let bytes = std::fs::read(&learner).unwrap();
+    std::fs::write(&learner, &bytes[..bytes.len() - 100]).unwrap();
+    let corrupt = trainer(interrupted.path(), vec![32, 32], &config(600)).resume();
+    let message = corrupt.err().unwrap().to_string();
+    assert!(message.contains("truncated or corrupt"), "{message}");
+}

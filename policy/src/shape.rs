@@ -1,0 +1,124 @@
+//! What a policy's networks read and how they are built: the input, the CNN, and the shape a
+//! policy file stores to rebuild its actor.
+
+use env::{ImageShape, ObservationSpace};
+use serde::{Deserialize, Serialize};
+
+/// Metadata key of a policy file: its [`PolicyShape`] as JSON.
+pub const POLICY_KEY: &str = "rtrl.policy";
+
+/// Bounds of the actor's log standard deviation. The lower one is −5 (as CleanRL's SAC), not
+/// the reference implementation's −20: on the racing task a fixed small α let the policy's
+/// entropy fall to −9, it stopped exploring, and once it had learned to stop it never tried
+/// to drive again.
+pub const LOG_STD_MIN: f32 = -5.0;
+pub const LOG_STD_MAX: f32 = 2.0;
+
+/// What a network reads: a float vector and, for the image pipeline, a stack of grey images.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InputShape {
+    pub floats: usize,
+    pub images: Option<ImageShape>,
+}
+
+impl InputShape {
+    /// A float vector alone.
+    pub fn floats(floats: usize) -> Self {
+        Self {
+            floats,
+            images: None,
+        }
+    }
+}
+
+impl From<&ObservationSpace> for InputShape {
+    fn from(space: &ObservationSpace) -> Self {
+        Self {
+            floats: space.float_len(),
+            images: space.images,
+        }
+    }
+}
+
+/// The convolutions over an image stack: channels and kernel sizes, each layer of stride 2
+/// and followed by a ReLU.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CnnShape {
+    pub channels: Vec<i64>,
+    pub kernels: Vec<i64>,
+}
+
+impl Default for CnnShape {
+    /// The reference game system's CNN: 64/64/128/128 channels, kernels 8/4/4/4.
+    fn default() -> Self {
+        Self {
+            channels: vec![64, 64, 128, 128],
+            kernels: vec![8, 4, 4, 4],
+        }
+    }
+}
+
+/// The stride of every convolution.
+pub const CNN_STRIDE: usize = 2;
+
+impl CnnShape {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.channels.is_empty()
+            || self.channels.len() != self.kernels.len()
+            || self.channels.iter().chain(&self.kernels).any(|&v| v <= 0)
+        {
+            return Err(format!(
+                "[learner.cnn] needs as many positive channels as kernels (channels {:?}, kernels {:?})",
+                self.channels, self.kernels
+            ));
+        }
+        Ok(())
+    }
+
+    /// Side of the last feature map for images of `side` pixels, if every layer fits.
+    pub fn output_side(&self, side: usize) -> Option<i64> {
+        self.kernels.iter().try_fold(side as i64, |side, &kernel| {
+            (side >= kernel).then_some((side - kernel) / CNN_STRIDE as i64 + 1)
+        })
+    }
+}
+
+/// What a policy file needs to rebuild its actor (metadata [`POLICY_KEY`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyShape {
+    pub observation_dim: usize,
+    /// The image stack it reads (image pipeline).
+    #[serde(default)]
+    pub images: Option<ImageShape>,
+    pub action_dim: usize,
+    pub hidden: Vec<i64>,
+    #[serde(default)]
+    pub cnn: CnnShape,
+}
+
+impl PolicyShape {
+    pub fn input(&self) -> InputShape {
+        InputShape {
+            floats: self.observation_dim,
+            images: self.images,
+        }
+    }
+
+    /// The shape's own consistency: a valid CNN that fits its images.
+    pub fn validate(&self) -> Result<(), String> {
+        self.cnn.validate()?;
+        if let Some(images) = self.images
+            && self.cnn.output_side(images.side).is_none()
+        {
+            return Err(format!(
+                "its CNN (kernels {:?}) does not fit its {}-pixel images",
+                self.cnn.kernels, images.side
+            ));
+        }
+        if self.hidden.iter().any(|&width| width <= 0) {
+            return Err(format!("hidden widths {:?} must be positive", self.hidden));
+        }
+        Ok(())
+    }
+}

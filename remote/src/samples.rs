@@ -1,0 +1,494 @@
+//! Samples on the wire: a worker's transitions as [`proto::SampleBatch`]es, compressed, and
+//! rebuilt in the trainer's replay memory.
+//!
+//! A batch holds segments: consecutive steps of one episode from the observation they start at
+//! (sent whole). Every later observation carries its floats and only the frames of its image
+//! stack that the previous observation does not have — the stack is the previous one's last
+//! (depth − n) frames and these n, so a plain frame stack sends one frame a step, a repeated
+//! observation (DelayedEnv) none — each frame a lossless grey PNG. Every batch starts a new
+//! segment, so a batch dropped on the way costs only its own steps.
+
+use std::io::Cursor;
+
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{ExtendedColorType, ImageEncoder, ImageReader};
+
+use super::RemoteError;
+use super::proto;
+use env::{Delays, ImageShape, Observation};
+#[cfg(feature = "trainer")]
+use learn::{ReplayMemory, Transition};
+use policy::InputShape;
+
+/// One transition, owned: what a worker took and what the trainer rebuilds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OwnedStep {
+    pub action: Vec<f32>,
+    pub reward: f64,
+    pub terminal: bool,
+    pub end: bool,
+    pub delays: Option<Delays>,
+    pub next: Observation,
+}
+
+/// Consecutive steps of one episode from `first`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Run {
+    pub first: Observation,
+    pub steps: Vec<OwnedStep>,
+}
+
+impl Run {
+    /// Pushes its transitions into `memory`.
+    #[cfg(feature = "trainer")]
+    pub fn push_into(&self, memory: &mut ReplayMemory) {
+        let mut observation = &self.first;
+        for step in &self.steps {
+            memory.push(&Transition {
+                observation,
+                action: &step.action,
+                reward: step.reward,
+                next_observation: &step.next,
+                terminal: step.terminal,
+                end: step.end,
+                delays: step.delays,
+            });
+            observation = &step.next;
+        }
+    }
+}
+
+/// Builds a worker's batches step by step.
+pub struct SampleEncoder {
+    worker: String,
+    images: Option<ImageShape>,
+    sequence: u64,
+    segments: Vec<proto::Segment>,
+    episodes: Vec<proto::EpisodeSummary>,
+    /// The last observation of the open segment (what the next step's x is).
+    previous: Option<Observation>,
+    /// Steps in the open batch.
+    steps: usize,
+    /// What the batch must rebuild into, kept when verifying.
+    originals: Option<Vec<Run>>,
+}
+
+impl SampleEncoder {
+    /// `verify`: every batch is decoded again and compared with the transitions it came from
+    /// (the debug check; costs a decode per batch).
+    pub fn new(worker: &str, images: Option<ImageShape>, verify: bool) -> Self {
+        Self {
+            worker: worker.into(),
+            images,
+            sequence: 0,
+            segments: Vec::new(),
+            episodes: Vec::new(),
+            previous: None,
+            steps: 0,
+            originals: verify.then(Vec::new),
+        }
+    }
+
+    /// A new episode starts at `observation`.
+    pub fn start(&mut self, observation: &Observation) -> Result<(), RemoteError> {
+        self.segments.push(proto::Segment {
+            first: Some(self.encode(observation, None)?),
+            steps: Vec::new(),
+        });
+        if let Some(originals) = &mut self.originals {
+            originals.push(Run {
+                first: observation.clone(),
+                steps: Vec::new(),
+            });
+        }
+        self.previous = Some(observation.clone());
+        Ok(())
+    }
+
+    /// The step from the current observation: `step.next` becomes the current one.
+    pub fn push(&mut self, step: &OwnedStep) -> Result<(), RemoteError> {
+        let Some(previous) = self.previous.take() else {
+            return Err(RemoteError::Samples("push before start".into()));
+        };
+        if self.segments.is_empty() {
+            // A batch was taken mid-episode: the new one starts from the current observation.
+            self.segments.push(proto::Segment {
+                first: Some(self.encode(&previous, None)?),
+                steps: Vec::new(),
+            });
+            if let Some(originals) = &mut self.originals {
+                originals.push(Run {
+                    first: previous.clone(),
+                    steps: Vec::new(),
+                });
+            }
+        }
+        let next = self.encode(&step.next, Some(&previous))?;
+        let segment = self.segments.last_mut().expect("a segment is open");
+        segment.steps.push(proto::Step {
+            action: step.action.clone(),
+            reward: step.reward,
+            terminal: step.terminal,
+            end: step.end,
+            delays: step.delays.map(|d| proto::Delays {
+                omega: d.omega as u32,
+                alpha: d.alpha as u32,
+                kappa: d.kappa as u32,
+            }),
+            next: Some(next),
+        });
+        if let Some(originals) = &mut self.originals {
+            originals
+                .last_mut()
+                .expect("a run is open")
+                .steps
+                .push(step.clone());
+        }
+        self.previous = Some(step.next.clone());
+        self.steps += 1;
+        Ok(())
+    }
+
+    pub fn episode(&mut self, summary: proto::EpisodeSummary) {
+        self.episodes.push(summary);
+    }
+
+    /// Steps in the open batch.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// The open batch, if it holds anything; the next one starts a new segment. With
+    /// verification on, fails if the batch does not rebuild into its transitions.
+    pub fn take_batch(
+        &mut self,
+        dropped_steps: u64,
+        decoder: Option<&SampleDecoder>,
+    ) -> Result<Option<proto::SampleBatch>, RemoteError> {
+        if self.steps == 0 && self.episodes.is_empty() {
+            return Ok(None);
+        }
+        self.sequence += 1;
+        let batch = proto::SampleBatch {
+            worker: self.worker.clone(),
+            sequence: self.sequence,
+            segments: std::mem::take(&mut self.segments)
+                .into_iter()
+                .filter(|segment| !segment.steps.is_empty())
+                .collect(),
+            episodes: std::mem::take(&mut self.episodes),
+            dropped_steps,
+        };
+        self.steps = 0;
+        if let (Some(originals), Some(decoder)) = (&mut self.originals, decoder) {
+            let expected: Vec<Run> = std::mem::take(originals)
+                .into_iter()
+                .filter(|run| !run.steps.is_empty())
+                .collect();
+            if decoder.decode(&batch)? != expected {
+                return Err(RemoteError::Samples(format!(
+                    "batch {} of {} does not rebuild into the transitions it was made of",
+                    batch.sequence, batch.worker
+                )));
+            }
+        }
+        Ok(Some(batch))
+    }
+
+    /// An observation's floats and its new frames (all of them without `previous`).
+    fn encode(
+        &self,
+        observation: &Observation,
+        previous: Option<&Observation>,
+    ) -> Result<proto::Observation, RemoteError> {
+        let frames = match (self.images, &observation.images) {
+            (Some(shape), Some(stack)) => {
+                let old = previous.and_then(|p| p.images.as_deref());
+                let new = new_frames(shape, old, stack);
+                frames_of(shape, stack)
+                    .skip(shape.depth - new)
+                    .map(|frame| png(shape.side, frame))
+                    .collect::<Result<_, _>>()?
+            }
+            (None, None) => Vec::new(),
+            _ => {
+                return Err(RemoteError::Samples(
+                    "the observation's images do not match the env's space".into(),
+                ));
+            }
+        };
+        Ok(proto::Observation {
+            floats: observation.floats.clone(),
+            frames,
+        })
+    }
+}
+
+fn frames_of(shape: ImageShape, stack: &[u8]) -> std::slice::Chunks<'_, u8> {
+    stack.chunks(shape.side * shape.side)
+}
+
+/// The fewest new frames n such that `stack` is the last (depth − n) frames of `old` followed
+/// by n others.
+fn new_frames(shape: ImageShape, old: Option<&[u8]>, stack: &[u8]) -> usize {
+    let Some(old) = old else {
+        return shape.depth;
+    };
+    let frame = shape.side * shape.side;
+    (0..shape.depth)
+        .find(|&n| old[n * frame..] == stack[..(shape.depth - n) * frame])
+        .unwrap_or(shape.depth)
+}
+
+fn png(side: usize, frame: &[u8]) -> Result<Vec<u8>, RemoteError> {
+    let mut bytes = Vec::with_capacity(frame.len() / 2);
+    PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, FilterType::Adaptive)
+        .write_image(frame, side as u32, side as u32, ExtendedColorType::L8)
+        .map_err(|e| RemoteError::Samples(format!("encoding a frame: {e}")))?;
+    Ok(bytes)
+}
+
+/// Checks and rebuilds batches for observations of `input` and actions of `action_dim`.
+#[derive(Clone, Debug)]
+pub struct SampleDecoder {
+    input: InputShape,
+    action_dim: usize,
+}
+
+impl SampleDecoder {
+    pub fn new(input: InputShape, action_dim: usize) -> Self {
+        Self { input, action_dim }
+    }
+
+    /// Every run of the batch, or the first thing wrong with it (nothing is half-decoded).
+    pub fn decode(&self, batch: &proto::SampleBatch) -> Result<Vec<Run>, RemoteError> {
+        batch
+            .segments
+            .iter()
+            .enumerate()
+            .map(|(k, segment)| {
+                self.decode_segment(segment)
+                    .map_err(|e| RemoteError::Samples(format!("segment {k}: {e}")))
+            })
+            .collect()
+    }
+
+    fn decode_segment(&self, segment: &proto::Segment) -> Result<Run, String> {
+        let first = segment.first.as_ref().ok_or("no first observation")?;
+        let first = self.decode_observation(first, None)?;
+        let mut steps: Vec<OwnedStep> = Vec::with_capacity(segment.steps.len());
+        for (k, step) in segment.steps.iter().enumerate() {
+            let fail = |reason: String| format!("step {k}: {reason}");
+            if step.action.len() != self.action_dim {
+                return Err(fail(format!(
+                    "{} action components, the trainer's env takes {}",
+                    step.action.len(),
+                    self.action_dim
+                )));
+            }
+            if !step.reward.is_finite() || step.action.iter().any(|a| !a.is_finite()) {
+                return Err(fail("a reward or action is not finite".into()));
+            }
+            let previous = steps.last().map_or(&first, |s| &s.next);
+            let next = step.next.as_ref().ok_or_else(|| fail("no next".into()))?;
+            let next = self
+                .decode_observation(next, Some(previous))
+                .map_err(fail)?;
+            steps.push(OwnedStep {
+                action: step.action.clone(),
+                reward: step.reward,
+                terminal: step.terminal,
+                end: step.end,
+                delays: step.delays.map(|d| Delays {
+                    omega: d.omega as usize,
+                    alpha: d.alpha as usize,
+                    kappa: d.kappa as usize,
+                }),
+                next,
+            });
+        }
+        Ok(Run { first, steps })
+    }
+
+    fn decode_observation(
+        &self,
+        observation: &proto::Observation,
+        previous: Option<&Observation>,
+    ) -> Result<Observation, String> {
+        if observation.floats.len() != self.input.floats {
+            return Err(format!(
+                "{} observation floats, the trainer's env makes {}",
+                observation.floats.len(),
+                self.input.floats
+            ));
+        }
+        if observation.floats.iter().any(|x| !x.is_finite()) {
+            return Err("an observation float is not finite".into());
+        }
+        let images = match self.input.images {
+            None if observation.frames.is_empty() => None,
+            None => return Err("frames for an env without images".into()),
+            Some(shape) => {
+                let new = observation.frames.len();
+                let kept = match previous.and_then(|p| p.images.as_deref()) {
+                    Some(old) if new <= shape.depth => &old[new * shape.side * shape.side..],
+                    _ if new == shape.depth => &[][..],
+                    _ => {
+                        return Err(format!(
+                            "{new} frames where the stack of {} needs {}",
+                            shape.depth,
+                            if previous.is_some() {
+                                format!("at most {}", shape.depth)
+                            } else {
+                                "all".into()
+                            }
+                        ));
+                    }
+                };
+                let mut stack = Vec::with_capacity(shape.len());
+                stack.extend_from_slice(kept);
+                for bytes in &observation.frames {
+                    stack.extend(decode_png(shape.side, bytes)?);
+                }
+                Some(stack)
+            }
+        };
+        Ok(Observation {
+            floats: observation.floats.clone(),
+            images,
+        })
+    }
+}
+
+/// A grey PNG of `side × side`, or why not; the size is checked before the pixels are read.
+fn decode_png(side: usize, bytes: &[u8]) -> Result<Vec<u8>, String> {
+    let reader = ImageReader::with_format(Cursor::new(bytes), image::ImageFormat::Png);
+    let decoder = reader.into_decoder().map_err(|e| format!("a frame: {e}"))?;
+    let (width, height) = image::ImageDecoder::dimensions(&decoder);
+    if (width as usize, height as usize) != (side, side) {
+        return Err(format!(
+            "a {width}×{height} frame, the stack's are {side}×{side}"
+        ));
+    }
+    if image::ImageDecoder::color_type(&decoder) != image::ColorType::L8 {
+        return Err("a frame that is not 8-bit grey".into());
+    }
+    let mut pixels = vec![0; side * side];
+    image::ImageDecoder::read_image(decoder, &mut pixels).map_err(|e| format!("a frame: {e}"))?;
+    Ok(pixels)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shape() -> ImageShape {
+        ImageShape { depth: 4, side: 8 }
+    }
+
+    fn frame(value: u8) -> Vec<u8> {
+        (0..64).map(|i| value.wrapping_add(i)).collect()
+    }
+
+    fn observation(frames: &[u8], speed: f32) -> Observation {
+        Observation {
+            floats: vec![speed, 1.0],
+            images: Some(frames.iter().flat_map(|&v| frame(v)).collect()),
+        }
+    }
+
+    fn step(next: Observation) -> OwnedStep {
+        OwnedStep {
+            action: vec![0.5, -0.5],
+            reward: 1.5,
+            terminal: false,
+            end: false,
+            delays: Some(Delays {
+                omega: 1,
+                alpha: 2,
+                kappa: 0,
+            }),
+            next,
+        }
+    }
+
+    #[test]
+    fn a_frame_stack_sends_one_new_frame_a_step_and_rebuilds_exactly() {
+        let decoder = SampleDecoder::new(
+            InputShape {
+                floats: 2,
+                images: Some(shape()),
+            },
+            2,
+        );
+        let mut encoder = SampleEncoder::new("w", Some(shape()), true);
+        encoder.start(&observation(&[1, 1, 1, 1], 0.0)).unwrap();
+        // A shift by one, a repeat (a delayed env), a shift by two, a whole new stack.
+        for frames in [[1, 1, 1, 2], [1, 1, 1, 2], [1, 2, 3, 4], [9, 8, 7, 6]] {
+            encoder.push(&step(observation(&frames, 1.0))).unwrap();
+        }
+        let batch = encoder.take_batch(0, Some(&decoder)).unwrap().unwrap();
+        let sent: Vec<usize> = batch.segments[0]
+            .steps
+            .iter()
+            .map(|s| s.next.as_ref().unwrap().frames.len())
+            .collect();
+        assert_eq!(sent, [1, 0, 2, 4]);
+        assert_eq!(batch.segments[0].first.as_ref().unwrap().frames.len(), 4);
+        // The next batch starts from the current observation, whole.
+        encoder
+            .push(&step(observation(&[8, 7, 6, 5], 2.0)))
+            .unwrap();
+        let batch = encoder.take_batch(3, Some(&decoder)).unwrap().unwrap();
+        assert_eq!(batch.sequence, 2);
+        assert_eq!(batch.dropped_steps, 3);
+        let runs = decoder.decode(&batch).unwrap();
+        assert_eq!(runs[0].first, observation(&[9, 8, 7, 6], 1.0));
+        assert_eq!(runs[0].steps[0].next, observation(&[8, 7, 6, 5], 2.0));
+    }
+
+    #[test]
+    fn a_batch_that_does_not_fit_the_trainer_is_refused_whole() {
+        let mut encoder = SampleEncoder::new("w", None, false);
+        encoder
+            .start(&Observation {
+                floats: vec![0.0; 3],
+                images: None,
+            })
+            .unwrap();
+        encoder
+            .push(&step(Observation {
+                floats: vec![1.0; 3],
+                images: None,
+            }))
+            .unwrap();
+        let batch = encoder.take_batch(0, None).unwrap().unwrap();
+        let wrong = SampleDecoder::new(InputShape::floats(4), 2);
+        let error = wrong.decode(&batch).unwrap_err().to_string();
+        assert!(
+            error.contains("3 observation floats, the trainer's env makes 4"),
+            "{error}"
+        );
+        let right = SampleDecoder::new(InputShape::floats(3), 2);
+        assert_eq!(right.decode(&batch).unwrap()[0].steps.len(), 1);
+
+        let mut bad = batch.clone();
+        bad.segments[0].steps[0].reward = f64::NAN;
+        assert!(right.decode(&bad).is_err());
+        let images = SampleDecoder::new(
+            InputShape {
+                floats: 3,
+                images: Some(shape()),
+            },
+            2,
+        );
+        let error = images.decode(&batch).unwrap_err().to_string();
+        assert!(
+            error.contains("0 frames where the stack of 4 needs all"),
+            "{error}"
+        );
+        let mut garbage = batch;
+        garbage.segments[0].first.as_mut().unwrap().frames = vec![vec![7; 40]; 4];
+        assert!(images.decode(&garbage).is_err());
+    }
+}

@@ -1,0 +1,121 @@
+//! `rtrl run`: drives a saved policy (through the pure-Rust `policy` crate, with or without
+//! libtorch) on the synthetic track or the live game, and prints its laps.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use env::{Env, LiveProfile, LiveRacing, RealTimeEnv};
+use learn::run_folder::{CONFIG_KEY, POLICY_FILE};
+use learn::{EpisodeReport, Evaluation, LapSummary, evaluate};
+use policy::{Policy, PolicyFile};
+
+use crate::config::Config;
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// A policy file (`policy.safetensors` of a run folder, or the folder).
+    #[arg(long)]
+    policy: PathBuf,
+    /// Laps to drive.
+    #[arg(long, default_value_t = 1)]
+    episodes: usize,
+    /// Overrides the training config's `[sim] track`.
+    #[arg(long)]
+    track: Option<String>,
+    /// Drive the live game (this machine's `[live]` config) instead of the synthetic env.
+    #[arg(long)]
+    live: bool,
+    /// With --live: overrides `[live] profile` (sim or trackmania).
+    #[arg(long, requires = "live")]
+    profile: Option<LiveProfile>,
+    /// One JSON object per lap, then the summary.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Drives a saved policy: the observation settings are the policy's own training config; the
+/// device, `[live]` and `[keyboard]` are this machine's (`--config`, flags).
+pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
+    let path = if args.policy.is_dir() {
+        args.policy.join(POLICY_FILE)
+    } else {
+        args.policy.clone()
+    };
+    let file = PolicyFile::read(&path)?;
+    let mut config = Config::parse(file.metadata(CONFIG_KEY)?)
+        .with_context(|| format!("the training config stored in {}", path.display()))?;
+    if let Some(track) = &args.track {
+        config.sim.track = track.clone();
+    }
+    let mut live = local.live.clone();
+    if let Some(profile) = args.profile {
+        live.profile = profile;
+    }
+    let (reports, live_loop) = if args.live {
+        let racing = config.racing();
+        let interface = LiveRacing::connect(&live, &racing, &local.keyboard)?;
+        let mut env = RealTimeEnv::new(interface, racing.timing.clone())?;
+        let laps = drive(&mut env, &file.policy, args.episodes)?;
+        (laps, Some(env.benchmarks().report()))
+    } else {
+        let mut env = config.evaluation().make_env(config.seed)?;
+        (drive(&mut env, &file.policy, args.episodes)?, None)
+    };
+    let reports: Vec<EpisodeReport> = reports.into_iter().map(|e| e.report).collect();
+    print_laps(&reports, args.json)?;
+    let track = match (args.live, live.profile) {
+        (false, _) => config.world_name(),
+        (true, LiveProfile::Sim) => live.track.clone(),
+        (true, LiveProfile::Trackmania) => live.map.clone().unwrap_or_else(|| "TrackMania".into()),
+    };
+    let summary = LapSummary {
+        live_loop,
+        ..LapSummary::new(&track, &reports)
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        println!("{summary}");
+        if let Some(live_loop) = &summary.live_loop {
+            println!("live loop: {}", live_loop.line());
+        }
+    }
+    Ok(())
+}
+
+/// `episodes` deterministic laps of `policy`, lap k from reset seed k (so `rtrl run` repeats
+/// the final evaluation of `rtrl train`).
+pub fn drive<E: Env>(
+    env: &mut E,
+    policy: &Policy,
+    episodes: usize,
+) -> anyhow::Result<Vec<Evaluation>> {
+    (0..episodes)
+        .map(|k| {
+            let mut evaluation = evaluate(env, |o| policy.act(o), Some(k as u64))?;
+            evaluation.report.episode = k as u64;
+            Ok(evaluation)
+        })
+        .collect()
+}
+
+fn print_laps(reports: &[EpisodeReport], json: bool) -> anyhow::Result<()> {
+    for report in reports {
+        if json {
+            println!("{}", serde_json::to_string(report)?);
+        } else {
+            println!(
+                "lap {}: {} (return {:.1}, {} steps)",
+                report.episode + 1,
+                match (report.finished, report.lap_time) {
+                    (true, Some(lap)) => format!("finished in {lap:.2} s"),
+                    _ => "did not finish".into(),
+                },
+                report.episode_return,
+                report.length
+            );
+        }
+    }
+    Ok(())
+}
