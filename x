@@ -12,7 +12,7 @@ cd "$(dirname "$0")"
 TORCH_VERSION=2.13.0
 CACHE_DIR=${RTRL_CACHE_DIR:-$HOME/.cache/rtrl}
 VENV=$CACHE_DIR/venv-torch-$TORCH_VERSION
-# DESIGN.md §10: what xcap (window capture), enigo/x11rb (keys), minifb (the sim window) and
+# What xcap (window capture), enigo/x11rb (keys), minifb (the sim window) and
 # bindgen need to build, plus Xvfb and an EWMH window manager for the live tests.
 APT_PACKAGES=(pkg-config libclang-dev libxcb1-dev libxcb-shm0-dev libxcb-randr0-dev
   libgbm-dev libpipewire-0.3-dev libwayland-dev libegl-dev libxkbcommon-dev
@@ -97,22 +97,41 @@ ensure_display() {
   say "started Xvfb (pid $xvfb) and openbox (pid $wm) on $DISPLAY"
 }
 
+# The libtorch-free build, what the gaming PC runs: its tree holds no tch, and its tests pass,
+# among them a policy trained by the default build driven by it, live and in the synthetic env.
+# It shares target/ with the default build (cargo keeps both feature sets' artifacts apart);
+# the default build's rtrl is copied aside first, since target/debug/rtrl becomes this one.
+test_play_build() {
+  say "the libtorch-free build (cargo test --no-default-features)"
+  if cargo tree -p rtrl --no-default-features -e normal,build --prefix none | grep -qE '^(tch|torch-sys) '; then
+    say "the libtorch-free build links tch:"; cargo tree -p rtrl --no-default-features -i tch; exit 1
+  fi
+  cargo build --bin rtrl
+  cp target/debug/rtrl target/rtrl-with-torch
+  RTRL_TORCH_BIN="$PWD/target/rtrl-with-torch" \
+    cargo test -p rtrl -p policy -p remote --no-default-features "$@"
+}
+
 case "${1:-help}" in
   setup) setup ;;
   build) setup; cargo build --release --bin rtrl ;;
+  build-play) cargo build --release --bin rtrl --no-default-features ;;
   train)
     shift; setup
     cargo build --release --bin rtrl
     target/release/rtrl train "$@" ;;
   test)
     shift; setup; ensure_display
-    cargo test --workspace "$@" ;;
+    cargo test --workspace "$@"
+    test_play_build "$@" ;;
   help | -h | --help)
     cat <<HELP
 ./x setup      install what rtrl needs (apt packages when root, torch venv, cargo config)
 ./x build      set up, then build target/release/rtrl
+./x build-play build target/release/rtrl without libtorch (the play side: no set-up needed)
 ./x train ...  set up, build, then run \`rtrl train ...\` on the built-in track
-./x test ...   set up, start Xvfb + openbox when no display is set, run \`cargo test --workspace ...\`
+./x test ...   set up, start Xvfb + openbox when no display is set, run \`cargo test --workspace ...\`,
+               then the libtorch-free build's tests (\`--no-default-features\`)
 HELP
     ;;
   *) say "unknown command '$1' (try ./x help)"; exit 2 ;;

@@ -35,11 +35,11 @@ pub struct Config {
     pub live: LiveConfig,
     /// Random action and observation delays (for DCAC): constant, uniform or wifi laws.
     pub delays: DelayConfig,
-    /// The pixel lidar (DESIGN.md §5).
+    /// The pixel lidar.
     pub lidar: LidarConfig,
     /// The image pipeline's frame stack.
     pub images: StackConfig,
-    /// The progress reward's constants (DESIGN.md §6).
+    /// The progress reward's constants.
     pub reward: RewardConfig,
     /// Keys of the keyboard controller.
     pub keyboard: KeyboardConfig,

@@ -6,6 +6,7 @@ use std::process::Command;
 
 use common::{rtrl, text};
 
+#[cfg(feature = "torch")]
 #[test]
 fn doctor_proves_libtorch_learns() {
     let out = rtrl(&["doctor", "--json", "--device", "cpu", "--seed", "3"]);
@@ -248,4 +249,23 @@ fn bench_without_a_subject_says_what_it_can_time() {
         "{}",
         text(&out.stderr)
     );
+}
+
+#[cfg(not(feature = "torch"))]
+#[test]
+fn the_libtorch_free_build_says_what_to_use_for_the_commands_that_learn() {
+    for command in [
+        vec!["train"],
+        vec!["trainer", "--steps", "10"],
+        vec!["doctor"],
+        vec!["bench", "--learn"],
+    ] {
+        let out = rtrl(&command);
+        assert!(!out.status.success(), "{command:?} must fail");
+        let stderr = text(&out.stderr);
+        assert!(
+            stderr.contains("built without libtorch") && stderr.contains("./x build"),
+            "{command:?}: {stderr}"
+        );
+    }
 }

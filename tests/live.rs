@@ -10,7 +10,9 @@ use env::{
 };
 
 mod common;
-use common::{focus_sim_window, rtrl, rtrl_on_cpu, start_sim, take_display, text};
+use common::{
+    focus_sim_window, rtrl, rtrl_on_cpu, rtrl_that_trains, start_sim, take_display, text,
+};
 
 fn live_config(address: &str) -> LiveConfig {
     LiveConfig {
@@ -235,13 +237,32 @@ fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
     let training = dir.path().join("train.toml");
     std::fs::write(&training, OVAL_TRAINING).unwrap();
     let run = dir.path().join("oval");
-    let trained = rtrl_on_cpu(
+    // Trained by the default build; in the libtorch-free build, by the one RTRL_TORCH_BIN
+    // names, and driven by this one.
+    let trained = rtrl_that_trains(
         &training,
         &["train", "--track", "oval", "--out", run.to_str().unwrap()],
     );
     assert!(trained.status.success(), "{}", text(&trained.stderr));
     let stdout = text(&trained.stdout);
     assert!(stdout.contains("1/1 laps of oval finished"), "{stdout}");
+
+    // This build drives the saved policy through the same lap in the synthetic env, to the
+    // step: the final evaluation of `rtrl train` is lap 0 of `rtrl run`.
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
+    let replayed = rtrl_on_cpu(
+        &training,
+        &["run", "--policy", run.to_str().unwrap(), "--json"],
+    );
+    assert!(replayed.status.success(), "{}", text(&replayed.stderr));
+    let replayed = json_lines(&text(&replayed.stdout));
+    assert_eq!(
+        replayed[1]["mean_lap_time"], summary["mean_lap_time"],
+        "rtrl run {} against rtrl train's final evaluation {summary}",
+        replayed[1]
+    );
+    assert_eq!(replayed[1]["mean_return"], summary["mean_return"]);
 
     let (_sim, address) = start_sim(&["--track", "oval"]);
     focus_sim_window();
@@ -295,6 +316,7 @@ report_every = 100
 publish_every = 50
 ";
 
+#[cfg(feature = "torch")]
 #[test]
 fn a_short_live_training_run_checkpoints_and_its_samples_are_valid() {
     let Some(_display) = take_display() else {

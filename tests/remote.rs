@@ -3,6 +3,8 @@
 //! restarted; a wrong token refused; oversized and garbage messages refused without the relay
 //! failing or growing.
 
+#![cfg(feature = "torch")] // they train: the libtorch-free build has tests/play_build.rs
+
 mod common;
 
 use std::io::Write;

@@ -1,6 +1,8 @@
 //! `rtrl train`, `rtrl run` and `rtrl plot` end to end on a small budget: the run folder and its
 //! reports, a resumed run, a policy driven on its own, and clear errors for bad files.
 
+#![cfg(feature = "torch")] // they train: the libtorch-free build has tests/play_build.rs
+
 mod common;
 
 use std::path::Path;

@@ -9,7 +9,7 @@ use std::time::Instant;
 use capture::{CaptureMethod, Frame, FrameStack, Lidar, LidarConfig, WindowCapture};
 use criterion::{Criterion, criterion_group, criterion_main};
 
-/// Screenshot + lidar of the reference system, milliseconds (DESIGN.md §11).
+/// Screenshot + lidar of the reference system, milliseconds.
 const REFERENCE_MS: f64 = 24.9;
 
 /// A frame of the synthetic world captured from the `rtrl sim` window (committed test data).

@@ -2,7 +2,7 @@
 //!
 //! The [`Frame`] type (RGBA pixels and the instant they were captured), sources of frames
 //! (window capture, recorded sequences), the pixel lidar and the grey frame stack
-//! (DESIGN.md §5). It links no libtorch and type-checks for Windows.
+//!. It links no libtorch and type-checks for Windows.
 
 mod frame;
 pub mod lidar;

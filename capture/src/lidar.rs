@@ -1,4 +1,4 @@
-//! The pixel lidar (DESIGN.md §5): beams from a point near the bottom of the frame that stop at
+//! The pixel lidar: beams from a point near the bottom of the frame that stop at
 //! the first black pixel (a track border) or the frame's edge; each beam's value is the
 //! distance it reached, in pixels.
 

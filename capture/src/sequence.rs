@@ -8,7 +8,7 @@
 //! - `frames.jsonl`: one JSON object per frame, in order: `{"index": 0, "file":
 //!   "000000.png", "time": 0.0, "telemetry": [11 floats] or null, "action": [gas, brake,
 //!   steer] or null}` where `time` is seconds since the first frame's capture and
-//!   `telemetry` is the plugin's 11 floats in protocol order (DESIGN.md §6);
+//!   `telemetry` is the plugin's 11 floats in protocol order;
 //! - the frames as RGBA PNG files.
 //!
 //! A writer fills `NAME.partial/` and renames it to `NAME/` once every file is written and

@@ -1,4 +1,4 @@
-//! The image pipeline (DESIGN.md §5): each frame resized to a small grey square by area
+//! The image pipeline: each frame resized to a small grey square by area
 //! averaging, the last few kept as a stack, filled with the first frame at reset.
 
 use crate::Pixels;
@@ -140,7 +140,7 @@ impl FrameStack {
         })
     }
 
-    /// Writes the stack oldest first into `out` as floats scaled by 1/256 (DESIGN.md §5).
+    /// Writes the stack oldest first into `out` as floats scaled by 1/256.
     pub fn write_to(&self, out: &mut [f32]) {
         for (value, &pixel) in out.iter_mut().zip(self.images().flatten()) {
             *value = f32::from(pixel) / 256.0;

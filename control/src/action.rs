@@ -1,4 +1,4 @@
-/// What the driver does in one time step: `[gas, brake, steer] ∈ [-1, 1]³` (DESIGN.md §6).
+/// What the driver does in one time step: `[gas, brake, steer] ∈ [-1, 1]³`.
 ///
 /// Gas and brake count only above zero (a trigger's `max(x, 0)`); steer is left (−1) to
 /// right (+1).

@@ -1,4 +1,4 @@
-//! The keyboard as a controller (DESIGN.md §6): gas held while gas > 0, brake while brake > 0,
+//! The keyboard as a controller: gas held while gas > 0, brake while brake > 0,
 //! right while steer > 0.5, left while steer < −0.5; only key changes are sent; every key is
 //! released when the controller is dropped, panics included.
 

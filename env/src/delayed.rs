@@ -1,4 +1,4 @@
-//! Random action and observation delays on any turn-based env (DESIGN.md §7), as in the DCAC
+//! Random action and observation delays on any turn-based env, as in the DCAC
 //! paper's random-delay environments: every action (brain → world) and every observation
 //! (world → brain) draws a transmission delay in steps; what arrives after something newer is
 //! dropped; the rewards of observations the brain never sees are summed into the next one.
@@ -15,7 +15,7 @@ use super::{
 };
 
 /// Probabilities of 1, 2, …, 6 steps of delay of a real WiFi link at 20 ms steps
-/// (DESIGN.md §7).
+///.
 pub const WIFI_PROBABILITIES: [f64; 6] = [0.3082, 0.5927, 0.0829, 0.0075, 0.0031, 0.0056];
 
 /// How many steps an action or an observation takes to arrive.

@@ -1,4 +1,4 @@
-//! Environments (DESIGN.md §3): the turn-based [`Env`] trait and its implementations — the
+//! Environments: the turn-based [`Env`] trait and its implementations — the
 //! synthetic world ([`SimEnv`]), the live real-time loop ([`RealTimeEnv`] over a
 //! [`RealTimeInterface`] such as [`LiveRacing`]), random delays on any env ([`DelayedEnv`])
 //! and the swing-up [`Pendulum`].
@@ -26,6 +26,19 @@ pub use realtime::{
 pub use recorded_drive::{DriveSummary, RecordError, record_autopilot};
 pub use scripted::{ScriptedLog, ScriptedWorld};
 pub use sim::{SimConfig, SimEnv};
+
+/// Episode seeds lie below this: seeds from it up are free for evaluations.
+pub const EPISODE_SEEDS: u64 = 1 << 40;
+
+/// The seed of everything random in episode `episode` of a run seeded `seed` (its reset, its
+/// exploration and the learner's draws): SplitMix64 of the pair, below [`EPISODE_SEEDS`], so
+/// that runs, workers and episodes with different seeds draw apart.
+pub fn episode_seed(seed: u64, episode: u64) -> u64 {
+    let mut z = seed ^ episode.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    (z ^ (z >> 31)) & (EPISODE_SEEDS - 1)
+}
 
 /// What an environment gives the agent: a float vector (its layout named by the env's
 /// [`ObservationSpace`]) and, for the image pipeline, a stack of grey images.
@@ -159,7 +172,7 @@ pub struct Info {
     pub position: Option<[f64; 3]>,
     /// Lap time, seconds, when the car has finished.
     pub lap_time: Option<f64>,
-    /// Delays of this observation (DelayedEnv, DESIGN.md §7).
+    /// Delays of this observation (DelayedEnv, docs/architecture.md).
     pub delays: Option<Delays>,
 }
 
@@ -215,7 +228,7 @@ pub enum EnvError {
     Worker(String),
 }
 
-/// A turn-based environment (DESIGN.md §3).
+/// A turn-based environment.
 pub trait Env {
     fn observation_space(&self) -> ObservationSpace;
     fn action_space(&self) -> ActionSpace;

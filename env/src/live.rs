@@ -36,7 +36,7 @@ impl LiveProfile {
         }
     }
 
-    /// The window size each pipeline expects (DESIGN.md §5).
+    /// The window size each pipeline expects.
     pub fn window_size(self, pipeline: Pipeline) -> (u32, u32) {
         match pipeline {
             Pipeline::Lidar => (958, 488),

@@ -1,4 +1,4 @@
-//! Observation builders shared by the live loop and the synthetic env (DESIGN.md §5), and the
+//! Observation builders shared by the live loop and the synthetic env, and the
 //! action buffer every racing observation ends with (§4).
 
 use capture::{FrameStack, Lidar, LidarConfig, LidarHistory, Pixels, StackConfig};
@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{EnvError, ImageShape, Observation, ObservationSpace};
 
-/// Scales of the reference system (DESIGN.md §5): km/h, gear and rpm to about unit size.
+/// Scales of the reference system: km/h, gear and rpm to about unit size.
 const SPEED_SCALE: f32 = 1.0 / 1000.0;
 const GEAR_SCALE: f32 = 1.0 / 10.0;
 const RPM_SCALE: f32 = 1.0 / 10_000.0;
@@ -191,7 +191,7 @@ pub fn follow_the_gap(floats: &[f32], beams: usize, history: usize, max_speed: f
     [gas, 0.0, steer]
 }
 
-/// The last `len` actions, oldest first (DESIGN.md §4), appended to every observation.
+/// The last `len` actions, oldest first, appended to every observation.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ActionBuffer {
     len: usize,

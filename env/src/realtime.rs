@@ -1,7 +1,7 @@
-//! The real-time loop (DESIGN.md §4, rtgym's semantics): elastic constant time steps, the
+//! The real-time loop: elastic constant time steps, the
 //! action sent at a step's start, the observation captured at a fixed offset on a worker thread
 //! while the caller runs inference — or, in high-rate mode, captured in a loop of its own, each
-//! observation stamped with its capture time and its delay ω measured (DESIGN.md §7).
+//! observation stamped with its capture time and its delay ω measured.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -206,7 +206,7 @@ impl RunningStats {
 /// Step starts kept for the jitter percentiles.
 const JITTER_WINDOW: usize = 10_000;
 
-/// Every timing of the loop, in seconds (DESIGN.md §4).
+/// Every timing of the loop, in seconds.
 #[derive(Clone, Debug, Default)]
 pub struct Benchmarks {
     /// From one step's start (action sent) to the next.

@@ -18,7 +18,7 @@ use super::observation::{ActionBuffer, Observer, Pipeline};
 use super::realtime::RealTimeConfig;
 use super::{ActionSpace, Env, EnvError, Info, Observation, ObservationSpace, Step, check_action};
 
-/// Metres between the demonstration path's points (DESIGN.md §6).
+/// Metres between the demonstration path's points.
 const PATH_SPACING: f64 = 0.1;
 /// Longest autopilot lap tried when making a track's demonstration.
 const DEMONSTRATION_SECONDS: f64 = 900.0;

@@ -1,4 +1,4 @@
-//! Random delays (DESIGN.md §7) on a probe env whose observation is its step count and whose
+//! Random delays on a probe env whose observation is its step count and whose
 //! log says which action it applied at each step.
 
 use std::sync::{Arc, Mutex};

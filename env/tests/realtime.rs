@@ -1,4 +1,4 @@
-//! The real-time loop's timing (DESIGN.md §4) with the scripted world, which logs when each
+//! The real-time loop's timing with the scripted world, which logs when each
 //! action was sent and each observation captured. Timing tests run one at a time.
 
 use std::io::Write;

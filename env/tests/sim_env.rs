@@ -21,7 +21,7 @@ fn env(pipeline: Pipeline, action_delay: usize) -> SimEnv {
 #[test]
 fn observations_have_the_documented_layout() {
     let mut lidar = env(Pipeline::Lidar, 1);
-    // speed + 4 × 19 lidar + 2 actions × 3 (DESIGN.md §5).
+    // speed + 4 × 19 lidar + 2 actions × 3.
     assert_eq!(lidar.observation_space().float_len(), 83);
     let (observation, _) = lidar.reset(Some(0)).unwrap();
     assert_eq!(observation.floats.len(), 83);

@@ -43,7 +43,7 @@ impl std::str::FromStr for Algorithm {
     }
 }
 
-/// `[learner]` in the config; defaults are the DCAC paper's (DESIGN.md §7) except the entropy
+/// `[learner]` in the config; defaults are the DCAC paper's except the entropy
 /// coefficient, fixed at 0.01. The paper's α = 1 suits its MuJoCo rewards, while a racing step
 /// earns about 0.15 (0.75 scaled). A learned α (from 0.2, target entropy −3) let the entropy
 /// fall to −8 and then pushed α up until each step's soft reward α·H + s·r turned negative:

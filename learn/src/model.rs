@@ -1,4 +1,4 @@
-//! The networks (DESIGN.md §7): an input encoder (the floats as they are, or a CNN over the
+//! The networks: an input encoder (the floats as they are, or a CNN over the
 //! image stack beside them), MLP bodies, the tanh-squashed Gaussian actor, the Q critics of SAC
 //! and the state-value critics of RTAC and DCAC. Every network has an encoder of its own.
 

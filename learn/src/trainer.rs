@@ -12,7 +12,7 @@ use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use env::{Env, EnvError};
+use env::{Env, EnvError, episode_seed};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -24,16 +24,9 @@ use crate::learning::{Counters, Learning, TrainError, UpdateReports};
 use crate::memory::{ReplayMemory, Transition};
 use crate::run_folder::{POLICY_FILE, TrainEvent};
 
-/// Seeds of evaluation episodes start here (training episodes use small ones).
-const EVAL_SEED: u64 = 1 << 40;
-
-/// The seed of everything random in training episode `episode` (SplitMix64 of the pair).
-fn episode_seed(seed: u64, episode: u64) -> u64 {
-    let mut z = seed ^ episode.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    (z ^ (z >> 31)) & (EVAL_SEED - 1)
-}
+/// Seeds of evaluation episodes start here, above every training episode's
+/// ([`episode_seed`]).
+const EVAL_SEED: u64 = env::EPISODE_SEEDS;
 
 /// Training in one process: a [`Learning`] fed by an env, evaluated on a second one.
 pub struct Trainer<E: Env> {

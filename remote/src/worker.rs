@@ -18,7 +18,7 @@ use super::connection::{self, Backoff, Credentials, classify};
 use super::proto::{EpisodeSummary, Role, SampleBatch, WatchRequest};
 use super::samples::{OwnedStep, SampleDecoder, SampleEncoder};
 use super::{RemoteConfig, RemoteError, Swap, weights};
-use env::{Env, ObservationSpace};
+use env::{Env, ObservationSpace, episode_seed};
 use policy::{InputShape, Policy};
 
 /// What a worker needs besides its env.
@@ -316,11 +316,6 @@ fn swap(
         report.versions.push(version);
         on_event(WorkerEvent::Weights { version, updates });
     }
-}
-
-/// Worker episode k's seed, apart from every other worker's when their seeds differ.
-fn episode_seed(seed: u64, episode: u64) -> u64 {
-    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ episode
 }
 
 /// Sends the outbox's batches in order, reconnecting with backoff; a batch leaves the outbox

@@ -1,4 +1,4 @@
-//! The telemetry client: reads the game plugin's feed (DESIGN.md §6) on a thread of its own,
+//! The telemetry client: reads the game plugin's feed on a thread of its own,
 //! frames it on exactly 44 bytes whatever the TCP segmentation, keeps only the newest frame
 //! with a sequence number and its arrival time, reconnects with backoff when the feed drops,
 //! and says clearly when nothing fresh arrives instead of hanging.

@@ -1,6 +1,6 @@
 //! How well the car does: the telemetry feed, demonstration paths and the progress reward.
 //!
-//! It reads the OpenPlanet protocol (11 little-endian f32 per game frame, DESIGN.md §6),
+//! It reads the OpenPlanet protocol (11 little-endian f32 per game frame, docs/architecture.md),
 //! records and resamples demonstration laps, and turns progress along such a lap into a reward
 //! with the episode-end rules. It links no libtorch and type-checks for Windows.
 

@@ -1,4 +1,4 @@
-//! The progress reward (DESIGN.md §6): how many demonstration-path points the car has newly
+//! The progress reward: how many demonstration-path points the car has newly
 //! passed, and the rules that end an episode.
 
 use serde::{Deserialize, Serialize};

@@ -1,5 +1,5 @@
 //! The OpenPlanet telemetry frame: 11 little-endian f32 per game frame, no header
-//! (DESIGN.md §6).
+//!.
 
 /// Bytes in one frame of the plain protocol.
 pub const FRAME_BYTES: usize = 44;

@@ -25,6 +25,29 @@ pub fn rtrl_on_cpu(config: &std::path::Path, args: &[&str]) -> Output {
     rtrl(&all)
 }
 
+/// Runs `rtrl --config CONFIG --device cpu ARGS` with an rtrl that can train: this build
+/// when it has libtorch, else the default build that `RTRL_TORCH_BIN` names (`./x test`
+/// sets it when it tests the libtorch-free build).
+pub fn rtrl_that_trains(config: &std::path::Path, args: &[&str]) -> Output {
+    let binary = if cfg!(feature = "torch") {
+        std::path::PathBuf::from(env!("CARGO_BIN_EXE_rtrl"))
+    } else {
+        std::env::var_os("RTRL_TORCH_BIN")
+            .expect(
+                "RTRL_TORCH_BIN: the libtorch-free build's tests train with the default build's \
+                 rtrl (./x test sets it)",
+            )
+            .into()
+    };
+    let config = config.to_str().expect("a UTF-8 path");
+    Command::new(binary)
+        .args(["--config", config, "--device", "cpu"])
+        .args(args)
+        .env_remove("RTRL_CONFIG")
+        .output()
+        .expect("run the training rtrl binary")
+}
+
 pub fn text(bytes: &[u8]) -> String {
     String::from_utf8_lossy(bytes).into_owned()
 }

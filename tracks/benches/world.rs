@@ -40,7 +40,7 @@ fn render(c: &mut Criterion) {
             b.iter(|| renderer.render(black_box(world.pose()), &mut frame))
         });
     }
-    // The lidar's reads (DESIGN.md §5): 19 beams from (44/49·h, w/2) at 90°…270°, from 20 px
+    // The lidar's reads: 19 beams from (44/49·h, w/2) at 90°…270°, from 20 px
     // out, one pixel a step until a black pixel or the edge.
     let renderer = Renderer::new(
         &track,

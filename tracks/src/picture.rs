@@ -20,7 +20,7 @@ const GLYPHS: [(char, [u8; 5]); 12] = [
     (':', [0, 2, 0, 2, 0]),
 ];
 
-/// First row of the HUD strip: below the lidar's origin row (44/49 of the height, DESIGN.md
+/// First row of the HUD strip: below the lidar's origin row (44/49 of the height, docs/architecture.md
 /// §5), which no beam reads.
 pub fn hud_top(height: usize) -> usize {
     height * 44 / 49 + 2

@@ -169,7 +169,7 @@ impl World {
         }
     }
 
-    /// What the game's plugin would send now (DESIGN.md §6): km/h, metres, `y` up.
+    /// What the game's plugin would send now: km/h, metres, `y` up.
     pub fn telemetry(&self) -> Telemetry {
         let [x, z] = self.state.position;
         Telemetry {
