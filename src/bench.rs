@@ -140,7 +140,7 @@ fn bench_live(config: &Config, args: &BenchArgs, stop: &AtomicBool) -> anyhow::R
             cnn: config.learner.cnn.clone(),
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.seed);
-        let policy = Policy::untrained(shape, &mut rng).map_err(anyhow::Error::msg)?;
+        let policy = Policy::untrained(shape, &mut rng)?;
         drive(&mut env, args, &timing, Some(&policy), stop)?;
         let parts = env.interface().timings().report();
         report(

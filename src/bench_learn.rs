@@ -48,8 +48,7 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
             ..base.clone()
         };
         let (batch, hidden) = (learner_config.batch_size, learner_config.hidden.clone());
-        let mut learner =
-            build_learner(&space, ACTION, learner_config, device).map_err(anyhow::Error::msg)?;
+        let mut learner = build_learner(&space, ACTION, learner_config, device)?;
         let memory = random_memory(&space, ACTION, config.seed);
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed + 1);
         let samples = 200;
@@ -126,7 +125,7 @@ fn pure_rust_policy(
     let weights: HashMap<String, Weights> = remote::weights::from_tensors(&learner.policy_state())
         .into_iter()
         .collect();
-    Policy::from_weights(shape, &weights).map_err(anyhow::Error::msg)
+    Ok(Policy::from_weights(shape, &weights)?)
 }
 
 /// Steps in the memories `rtrl bench --learn` samples from.

@@ -207,8 +207,7 @@ async fn broadcast(
     shape: &PolicyShape,
 ) -> anyhow::Result<(usize, Vec<f64>)> {
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-    let tensors: Vec<_> = policy::untrained_weights(shape, &mut rng)
-        .map_err(anyhow::Error::msg)?
+    let tensors: Vec<_> = policy::untrained_weights(shape, &mut rng)?
         .into_iter()
         .collect();
     let run = rand::random();

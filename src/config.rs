@@ -31,7 +31,7 @@ pub struct Config {
     pub real_time: RealTimeConfig,
     /// The synthetic env: track, frame size, action delay, start spread.
     pub sim: SimConfig,
-    /// The live game: profile (sim or trackmania), window, telemetry, demonstration path.
+    /// The live game: profile (sim or trackmania), window, telemetry, reference path.
     pub live: LiveConfig,
     /// Random action and observation delays (for DCAC): constant, uniform or wifi laws.
     pub delays: DelayConfig,
@@ -64,9 +64,9 @@ impl Config {
     pub fn parse(text: &str) -> anyhow::Result<Self> {
         let config: Self = toml::from_str(text)?;
         config.real_time.validate()?;
-        config.learner.validate().map_err(anyhow::Error::msg)?;
-        config.train.validate().map_err(anyhow::Error::msg)?;
-        config.remote.validate().map_err(anyhow::Error::msg)?;
+        config.learner.validate()?;
+        config.train.validate()?;
+        config.remote.validate()?;
         Ok(config)
     }
 

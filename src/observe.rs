@@ -1,16 +1,20 @@
 //! `rtrl check`, `rtrl replay`, `rtrl capture`: the observation pipeline on one picture, a live
-//! window or a recorded sequence.
+//! window or a recorded sequence. `check` and `replay` build observations with the observer
+//! the envs use (`env::ObservationBuilder`), so they print the floats a policy reads, and the progress
+//! reward when a path is given.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use capture::picture::{draw_lidar, stack_picture};
+use capture::agent_view::{draw_lidar, stack_picture};
 use capture::sequence::SequenceWriter;
-use capture::{CaptureMethod, Frame, FrameSource, FrameStack, Lidar, Sequence, WindowCapture};
+use capture::{CaptureMethod, Frame, FrameSource, Lidar, Sequence, WindowCapture};
 use clap::Args;
-use reward::TelemetryClient;
+use env::observation::ObservationBuilder;
+use env::{Observation, ObservationSpace, Pipeline};
+use reward::{ProgressReward, ReferencePath, RewardBreakdown, Telemetry, TelemetryClient};
 use serde_json::json;
 
 use crate::config::Config;
@@ -41,9 +45,23 @@ pub struct CheckArgs {
     /// With --live: the telemetry feed the speed comes from.
     #[arg(long, default_value = "127.0.0.1:9000")]
     telemetry: String,
+    #[command(flatten)]
+    sight: SightArgs,
     /// Print JSON.
     #[arg(long)]
     json: bool,
+}
+
+/// What the observation is built with: flags over the config.
+#[derive(Args, Debug)]
+pub struct SightArgs {
+    /// Overrides `pipeline`: lidar or images.
+    #[arg(long)]
+    pipeline: Option<Pipeline>,
+    /// A reference path (`*.path.json`, from `rtrl record`): print each frame's progress
+    /// reward along it (needs the frames' telemetry).
+    #[arg(long, value_name = "FILE")]
+    path: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -53,9 +71,92 @@ pub struct ReplayArgs {
     /// One JSON object per frame, then a summary object.
     #[arg(long)]
     json: bool,
-    /// Write the frame stack after the last frame as a PNG (images side by side, oldest left).
+    /// Write the frame stack after the last frame as a PNG (images side by side, oldest left;
+    /// the image pipeline).
     #[arg(long)]
     stack_png: Option<PathBuf>,
+    #[command(flatten)]
+    sight: SightArgs,
+}
+
+/// The observer of the envs and, with a path, the progress reward: what a policy would read
+/// and earn from each frame.
+struct Sight {
+    observer: ObservationBuilder,
+    reward: Option<ProgressReward>,
+    frames: usize,
+}
+
+/// What one frame gave.
+struct Sighting {
+    observation: Observation,
+    reward: Option<RewardBreakdown>,
+    observe_us: f64,
+}
+
+impl Sight {
+    fn new(args: &SightArgs, config: &Config, width: usize, height: usize) -> anyhow::Result<Self> {
+        let pipeline = args.pipeline.unwrap_or(config.pipeline);
+        let observer =
+            ObservationBuilder::new(pipeline, &config.lidar, &config.images, width, height)?;
+        let reward = match &args.path {
+            Some(path) => Some(ProgressReward::new(
+                &ReferencePath::load(path)?,
+                config.reward.clone(),
+            )),
+            None => None,
+        };
+        Ok(Self {
+            observer,
+            reward,
+            frames: 0,
+        })
+    }
+
+    fn space(&self) -> ObservationSpace {
+        self.observer.space()
+    }
+
+    /// The observation of `frame` (the first one resets the history) and its reward.
+    fn see(&mut self, frame: &Frame, telemetry: Option<Telemetry>) -> anyhow::Result<Sighting> {
+        let known = telemetry.unwrap_or_default();
+        let started = Instant::now();
+        let observation = if self.frames == 0 {
+            self.observer.reset(frame, &known)?
+        } else {
+            self.observer.observe(frame, &known)?
+        };
+        let observe_us = micros(started);
+        let first = self.frames == 0;
+        self.frames += 1;
+        let reward = match (&mut self.reward, telemetry) {
+            (Some(reward), Some(telemetry)) if !first => {
+                Some(reward.step(telemetry.position(), telemetry.is_finished()))
+            }
+            (Some(_), None) => {
+                anyhow::bail!("--path needs the frames' telemetry (record with --telemetry ADDR)")
+            }
+            _ => None,
+        };
+        Ok(Sighting {
+            observation,
+            reward,
+            observe_us,
+        })
+    }
+
+    /// The newest lidar scan in pixels (lidar pipeline).
+    fn lidar_pixels(&self) -> Option<Vec<f32>> {
+        self.observer.newest_scan().map(|(_, scan)| scan)
+    }
+
+    /// The frame with the newest scan's beams drawn on it, or nothing (image pipeline).
+    fn picture(&self, frame: &Frame, path: &Path) -> anyhow::Result<()> {
+        if let Some((lidar, scan)) = self.observer.newest_scan() {
+            lidar_picture(frame, lidar, &scan, path)?;
+        }
+        Ok(())
+    }
 }
 
 #[derive(Args, Debug)]
@@ -116,24 +217,30 @@ pub fn check(args: CheckArgs, config: &Config) -> anyhow::Result<()> {
 fn check_frame(path: &Path, args: &CheckArgs, config: &Config) -> anyhow::Result<()> {
     let frame = Frame::load_png(path)?;
     let (width, height) = (frame.width() as usize, frame.height() as usize);
-    let lidar = Lidar::new(config.lidar.clone(), width, height)?;
-    let mut scan = vec![0.0; lidar.beam_count()];
-    let started = Instant::now();
-    lidar.scan_rgba(frame.rgba(), width, height, &mut scan)?;
-    let lidar_us = micros(started);
+    let mut sight = Sight::new(&args.sight, config, width, height)?;
+    let seen = sight.see(&frame, None)?;
     if let Some(out) = &args.out {
-        lidar_picture(&frame, &lidar, &scan, out)?;
+        sight.picture(&frame, out)?;
     }
+    let lidar = sight.lidar_pixels();
     if args.json {
         println!(
             "{}",
-            json!({"lidar": scan, "width": width, "height": height, "lidar_us": lidar_us})
+            json!({"observation": seen.observation.floats, "space": sight.space().to_string(),
+                   "lidar": lidar, "width": width, "height": height,
+                   "observe_us": seen.observe_us})
         );
     } else {
         println!(
-            "{} ({width}×{height}): lidar {scan:?} in {lidar_us:.1} µs",
-            path.display()
+            "{} ({width}×{height}): observation {} {:?} in {:.1} µs",
+            path.display(),
+            sight.space(),
+            seen.observation.floats,
+            seen.observe_us
         );
+        if let Some(lidar) = lidar {
+            println!("lidar (pixels): {lidar:?}");
+        }
         if let Some(out) = &args.out {
             println!("picture: {}", out.display());
         }
@@ -145,16 +252,18 @@ fn check_live(args: &CheckArgs, config: &Config) -> anyhow::Result<()> {
     let mut window = WindowCapture::open(&args.window, None, args.method)?;
     let (width, height) = window.size();
     let (width, height) = (width as usize, height as usize);
-    let lidar = Lidar::new(config.lidar.clone(), width, height)?;
+    let mut sight = Sight::new(&args.sight, config, width, height)?;
     let out = args
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from("rtrl-check"));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     println!(
-        "capturing `{}` ({width}×{height}) with {}; pictures every {} frames in {} (Ctrl-C stops)",
+        "capturing `{}` ({width}×{height}) with {}: {}; pictures every {} frames in {} (Ctrl-C \
+         stops)",
         args.window,
         window.method(),
+        sight.space(),
         args.every,
         out.display()
     );
@@ -163,50 +272,49 @@ fn check_live(args: &CheckArgs, config: &Config) -> anyhow::Result<()> {
         tracing::warn!("{e}; carrying on without speed");
     }
     let stop = crate::stop_flag()?;
-    let mut scan = vec![0.0; lidar.beam_count()];
-    let (mut capture_us, mut lidar_us) = (Vec::new(), Vec::new());
+    let (mut capture_us, mut observe_us) = (Vec::new(), Vec::new());
     let mut index = 0;
     while !stop.load(Ordering::Relaxed) && args.frames.is_none_or(|n| index < n) {
         let started = Instant::now();
         let frame = window.capture()?;
         capture_us.push(micros(started));
-        let started = Instant::now();
-        lidar.scan_rgba(frame.rgba(), width, height, &mut scan)?;
-        lidar_us.push(micros(started));
         let latest = telemetry.latest();
+        let seen = sight.see(&frame, latest.map(|r| r.telemetry))?;
+        observe_us.push(seen.observe_us);
         let speed = latest.map(|r| r.telemetry.speed);
         let age_ms = latest.map(|r| r.age().as_secs_f64() * 1e3);
+        let reward = seen.reward.map(|r| r.total);
         if args.json {
             println!(
                 "{}",
-                json!({"frame": index, "lidar": scan, "speed": speed, "telemetry_age_ms": age_ms,
-                       "capture_us": capture_us[index], "lidar_us": lidar_us[index]})
+                json!({"frame": index, "observation": seen.observation.floats,
+                       "lidar": sight.lidar_pixels(), "speed": speed, "reward": reward,
+                       "telemetry_age_ms": age_ms, "capture_us": capture_us[index],
+                       "observe_us": seen.observe_us})
             );
         } else {
             let speed = match (speed, age_ms) {
                 (Some(speed), Some(age)) => format!("{speed:.1} km/h ({age:.0} ms old)"),
                 _ => "no telemetry".to_owned(),
             };
+            let reward = reward.map_or(String::new(), |r| format!(" | reward {r:.2}"));
             println!(
-                "frame {index}: lidar {scan:?} | speed {speed} | capture {:.2} ms, lidar {:.1} µs",
+                "frame {index}: observation {:?} | speed {speed}{reward} | capture {:.2} ms, \
+                 observe {:.1} µs",
+                seen.observation.floats,
                 capture_us[index] / 1e3,
-                lidar_us[index]
+                seen.observe_us
             );
         }
         if index % args.every.max(1) == 0 {
-            lidar_picture(
-                &frame,
-                &lidar,
-                &scan,
-                &out.join(format!("check-{index:06}.png")),
-            )?;
+            sight.picture(&frame, &out.join(format!("check-{index:06}.png")))?;
         }
         index += 1;
     }
     println!(
-        "{index} frames: median capture {:.2} ms, median lidar {:.1} µs",
+        "{index} frames: median capture {:.2} ms, median observe {:.1} µs",
         median(&mut capture_us) / 1e3,
-        median(&mut lidar_us)
+        median(&mut observe_us)
     );
     Ok(())
 }
@@ -215,64 +323,68 @@ pub fn replay(args: ReplayArgs, config: &Config) -> anyhow::Result<()> {
     let sequence = Sequence::open(&args.dir)?;
     let meta = sequence.meta().clone();
     let (width, height) = (meta.width as usize, meta.height as usize);
-    let lidar = Lidar::new(config.lidar.clone(), width, height)?;
-    let mut stack = FrameStack::from_config(width, height, &config.images);
-    let mut scan = vec![0.0; lidar.beam_count()];
-    let (mut load_us, mut lidar_us, mut stack_us) = (Vec::new(), Vec::new(), Vec::new());
+    let mut sight = Sight::new(&args.sight, config, width, height)?;
+    let (mut load_us, mut observe_us) = (Vec::new(), Vec::new());
     if !args.json {
         println!(
-            "{}: {} frames of {width}×{height} from {}",
+            "{}: {} frames of {width}×{height} from {}; observation {}",
             args.dir.display(),
             meta.frames,
-            meta.source
+            meta.source,
+            sight.space()
         );
     }
     let records = sequence.records().to_vec();
     let mut source = sequence.into_source();
+    let mut episode_return = 0.0;
     for record in &records {
         let started = Instant::now();
         let frame = source.next_frame()?.context("sequence ended early")?;
         load_us.push(micros(started));
-        let started = Instant::now();
-        lidar.scan_rgba(frame.rgba(), width, height, &mut scan)?;
-        lidar_us.push(micros(started));
-        let started = Instant::now();
-        if record.index == 0 {
-            stack.reset(&frame);
-        } else {
-            stack.push(&frame);
-        }
-        stack_us.push(micros(started));
-        let means: Vec<f64> = stack
-            .images()
-            .map(|image| image.iter().map(|&v| f64::from(v)).sum::<f64>() / image.len() as f64)
-            .collect();
+        let seen = sight.see(&frame, record.telemetry.map(Telemetry::from_array))?;
+        observe_us.push(seen.observe_us);
+        let reward = seen.reward.map(|r| r.total);
+        episode_return += reward.unwrap_or(0.0);
+        let stack_means: Option<Vec<f64>> = seen.observation.images.as_ref().map(|images| {
+            let side = sight.space().images.expect("an image space").side;
+            images
+                .chunks(side * side)
+                .map(|image| image.iter().map(|&v| f64::from(v)).sum::<f64>() / image.len() as f64)
+                .collect()
+        });
         let k = record.index;
         if args.json {
             println!(
                 "{}",
-                json!({"index": k, "time": record.time, "lidar": scan, "stack_means": means,
-                       "load_us": load_us[k], "lidar_us": lidar_us[k], "stack_us": stack_us[k]})
+                json!({"index": k, "time": record.time, "observation": seen.observation.floats,
+                       "lidar": sight.lidar_pixels(), "stack_means": stack_means,
+                       "reward": reward, "load_us": load_us[k], "observe_us": observe_us[k]})
             );
         } else {
+            let reward = reward.map_or(String::new(), |r| format!(" reward {r:.2}"));
             println!(
-                "frame {k} t={:.3}s lidar {scan:?} | load {:.2} ms, lidar {:.1} µs, stack {:.1} µs",
+                "frame {k} t={:.3}s observation {:?}{reward} | load {:.2} ms, observe {:.1} µs",
                 record.time,
+                seen.observation.floats,
                 load_us[k] / 1e3,
-                lidar_us[k],
-                stack_us[k]
+                observe_us[k]
             );
         }
     }
     if let Some(path) = &args.stack_png {
-        let (rgba, width, height) = stack_picture(&stack, 1);
+        let stack = sight
+            .observer
+            .stack()
+            .context("--stack-png draws the image pipeline's stack: add --pipeline images")?;
+        let (rgba, width, height) = stack_picture(stack, 1);
         save_png(rgba, width, height, path)?;
     }
     let summary = json!({
         "frames": records.len(),
+        "space": sight.space().to_string(),
+        "return": sight.reward.is_some().then_some(episode_return),
         "median_load_us": median(&mut load_us),
-        "median_lidar_us": median(&mut lidar_us),
-        "median_stack_us": median(&mut stack_us),
+        "median_observe_us": median(&mut observe_us),
     });
     if args.json {
         println!("{summary}");

@@ -16,7 +16,7 @@ use learn::run_folder::{
 use learn::{EpisodeReport, UpdateStats};
 use plotters::prelude::*;
 use tracks::Track;
-use tracks::picture::draw_map;
+use tracks::drawing::draw_map;
 use tracks::render::Raster;
 
 use crate::config::Config;

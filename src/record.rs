@@ -12,7 +12,7 @@ use env::LiveConfig;
 use env::record_autopilot;
 use env::sim::SimConfig;
 use indicatif::{ProgressBar, ProgressStyle};
-use reward::{DemoPath, TelemetryClient};
+use reward::{ReferencePath, TelemetryClient};
 use tracks::{Autopilot, CarParams, Track, World};
 
 use crate::config::Config;
@@ -98,7 +98,7 @@ pub fn run(args: RecordArgs, config: &Config) -> anyhow::Result<()> {
             out,
         )
     };
-    let path = DemoPath::resample(&positions, args.spacing, &source)?;
+    let path = ReferencePath::resample(&positions, args.spacing, &source)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -117,7 +117,7 @@ pub fn run(args: RecordArgs, config: &Config) -> anyhow::Result<()> {
 fn autopilot_lap(track: &str) -> anyhow::Result<Vec<[f64; 3]>> {
     let mut world = World::new(Arc::new(Track::find(track)?), CarParams::default());
     Autopilot::new(&world)
-        .demonstration(&mut world, 900.0)
+        .record_lap(&mut world, 900.0)
         .with_context(|| format!("the autopilot did not finish {track}"))
 }
 

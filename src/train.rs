@@ -8,7 +8,7 @@ use std::sync::atomic::Ordering;
 
 use anyhow::Context;
 use clap::Args;
-use env::sim::demonstration;
+use env::sim::reference_path;
 use env::{Env, EnvKind, LiveProfile};
 use learn::demonstration::prefill;
 use learn::run_folder::{
@@ -107,8 +107,7 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
         env.action_space().dim,
         config.learner.clone(),
         device,
-    )
-    .map_err(anyhow::Error::msg)?;
+    )?;
     let metadata = BTreeMap::from([(CONFIG_KEY.to_string(), config.to_toml())]);
     let trainer = Trainer::new(
         env,
@@ -206,7 +205,7 @@ fn prefill_demonstrations<E: Env>(trainer: &mut Trainer<E>, config: &Config) -> 
         return Ok(());
     }
     let track = Arc::new(Track::find(&config.sim.track)?);
-    let path = demonstration(&track)?;
+    let path = reference_path(&track)?;
     for dir in &config.train.demonstrations {
         let summary = prefill(trainer.memory_mut(), dir, &config.racing(), &path)?;
         println!(

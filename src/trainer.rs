@@ -105,8 +105,7 @@ pub fn start_learning(
 ) -> anyhow::Result<(Learning, tch::Device)> {
     let device = config.device.resolve().context("choosing the device")?;
     tch::manual_seed(config.seed as i64);
-    let learner = build_learner(space, action_dim, config.learner.clone(), device)
-        .map_err(anyhow::Error::msg)?;
+    let learner = build_learner(space, action_dim, config.learner.clone(), device)?;
     let metadata = BTreeMap::from([(CONFIG_KEY.to_string(), config.to_toml())]);
     let mut learning = Learning::new(
         learner,

@@ -79,6 +79,14 @@ fn check_frame_prints_the_lidar_as_json_and_draws_it() {
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let lidar = report["lidar"].as_array().unwrap();
     assert_eq!(lidar.len(), 19);
+    // The observation the policy reads: speed, then 4 scans in frame heights (the first
+    // frame fills the history), newest last.
+    let observation = report["observation"].as_array().unwrap();
+    assert_eq!(observation.len(), 1 + 4 * 19, "{report}");
+    for (beam, pixels) in lidar.iter().enumerate() {
+        let in_heights = observation[1 + 3 * 19 + beam].as_f64().unwrap();
+        assert!((in_heights * 488.0 - pixels.as_f64().unwrap()).abs() < 1e-3);
+    }
     assert!(
         lidar
             .iter()
@@ -116,8 +124,24 @@ fn replay_reports_every_frame_and_the_stage_timings() {
         .collect();
     assert_eq!(lines.len(), 7, "6 frames and a summary");
     assert_eq!(lines[5]["index"], 5);
-    assert_eq!(lines[5]["stack_means"].as_array().unwrap().len(), 4);
-    assert!(lines[6]["median_lidar_us"].as_f64().unwrap() > 0.0);
+    assert_eq!(
+        lines[5]["observation"].as_array().unwrap().len(),
+        1 + 4 * 19
+    );
+    assert!(lines[6]["median_observe_us"].as_f64().unwrap() > 0.0);
+    // The image pipeline's observation: speed, gear, rpm beside a stack of 4 frames.
+    let out = rtrl(&[
+        "replay",
+        &data("sim-classic"),
+        "--json",
+        "--pipeline",
+        "images",
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let last: serde_json::Value =
+        serde_json::from_str(text(&out.stdout).lines().nth(5).unwrap()).unwrap();
+    assert_eq!(last["observation"].as_array().unwrap().len(), 3);
+    assert_eq!(last["stack_means"].as_array().unwrap().len(), 4);
     let out = rtrl(&["replay", "/nonexistent"]);
     assert!(text(&out.stderr).contains("/nonexistent is not a recorded sequence"));
 }
@@ -268,4 +292,69 @@ fn the_libtorch_free_build_says_what_to_use_for_the_commands_that_learn() {
             "{command:?}: {stderr}"
         );
     }
+}
+
+#[test]
+fn replay_with_a_path_earns_the_rewards_the_recorded_drive_earned() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("oval.path.json");
+    let frames = dir.path().join("drive");
+    let recorded = rtrl(&[
+        "record",
+        "--sim",
+        "--track",
+        "oval",
+        "--out",
+        path.to_str().unwrap(),
+    ]);
+    assert!(recorded.status.success(), "{}", text(&recorded.stderr));
+    let driven = rtrl(&[
+        "record",
+        "--sim",
+        "--track",
+        "oval",
+        "--frames",
+        frames.to_str().unwrap(),
+    ]);
+    assert!(driven.status.success(), "{}", text(&driven.stderr));
+    // "… the autopilot's N steps on oval (finished, return R); …"
+    let said = text(&driven.stdout);
+    let drive_return: f64 = said
+        .split("return ")
+        .nth(1)
+        .and_then(|rest| rest.split(')').next())
+        .and_then(|number| number.parse().ok())
+        .unwrap_or_else(|| panic!("a return in {said:?}"));
+
+    let out = rtrl(&[
+        "replay",
+        frames.to_str().unwrap(),
+        "--path",
+        path.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let lines: Vec<serde_json::Value> = text(&out.stdout)
+        .lines()
+        .map(|line| serde_json::from_str(line).unwrap())
+        .collect();
+    let summary = lines.last().unwrap();
+    let replayed = summary["return"].as_f64().unwrap();
+    assert!(
+        (replayed - drive_return).abs() < 0.05,
+        "replayed {replayed}, driven {drive_return}: {summary}"
+    );
+    assert!(lines[1]["reward"].as_f64().is_some(), "{}", lines[1]);
+    // Without the frames' telemetry a path cannot be followed.
+    let out = rtrl(&[
+        "replay",
+        &data("sim-classic"),
+        "--path",
+        path.to_str().unwrap(),
+    ]);
+    assert!(
+        text(&out.stderr).contains("needs the frames' telemetry"),
+        "{}",
+        text(&out.stderr)
+    );
 }

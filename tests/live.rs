@@ -46,7 +46,7 @@ fn a_scripted_policy_drives_the_sim_window_at_20_hz_for_rewards_equal_to_the_pro
     let (_sim, address) = start_sim(&[]);
     focus_sim_window();
     let config = live_config(&address);
-    let path = config.demonstration().unwrap();
+    let path = config.reference_path().unwrap();
     let settings = RacingSettings::default();
     let mut env = RealTimeEnv::new(connect(&config).unwrap(), settings.timing.clone()).unwrap();
     assert_eq!(env.observation_space().float_len(), 83);
@@ -172,9 +172,9 @@ fn trackmania_needs_a_demonstration_path_and_a_corrupt_one_is_named() {
         profile: LiveProfile::Trackmania,
         ..LiveConfig::default()
     };
-    let text = config.demonstration().unwrap_err().to_string();
+    let text = config.reference_path().unwrap_err().to_string();
     assert!(
-        text.contains("no demonstration path") && text.contains("rtrl record"),
+        text.contains("no reference path") && text.contains("rtrl record"),
         "{text}"
     );
     let dir = tempfile::tempdir().unwrap();
@@ -184,7 +184,7 @@ fn trackmania_needs_a_demonstration_path_and_a_corrupt_one_is_named() {
         path: Some(file),
         ..config
     };
-    let text = config.demonstration().unwrap_err().to_string();
+    let text = config.reference_path().unwrap_err().to_string();
     assert!(text.contains("map.path.json"), "{text}");
     // A map's path is looked for where `rtrl record --map` writes it.
     let config = LiveConfig {
@@ -192,7 +192,7 @@ fn trackmania_needs_a_demonstration_path_and_a_corrupt_one_is_named() {
         map: Some("no-such-map".into()),
         ..config
     };
-    let text = config.demonstration().unwrap_err().to_string();
+    let text = config.reference_path().unwrap_err().to_string();
     assert!(
         text.contains("tracks/paths/no-such-map.path.json")
             && text.contains("rtrl record --map no-such-map"),

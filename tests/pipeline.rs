@@ -86,7 +86,7 @@ fn committed_sequence_gives_the_stored_lidar_and_stack() {
         index += 1;
     }
     let picture = Frame::load_png(&data.join("sim-classic-stack.png")).unwrap();
-    let (rgba, width, height) = capture::picture::stack_picture(&stack, 1);
+    let (rgba, width, height) = capture::agent_view::stack_picture(&stack, 1);
     assert_eq!(
         (width as u32, height as u32),
         (picture.width(), picture.height())

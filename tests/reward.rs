@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use reward::{DemoPath, EpisodeEnd, ProgressReward, RewardConfig, Telemetry};
+use reward::{EpisodeEnd, ProgressReward, ReferencePath, RewardConfig, Telemetry};
 use tracks::{Autopilot, CarParams, Track, World};
 
 /// The autopilot's lap on `track`: the telemetry of every physics step (for the path) and of
@@ -26,7 +26,7 @@ fn autopilot_lap(track: &str) -> (Vec<Telemetry>, Vec<Telemetry>) {
 fn a_clean_lap_earns_the_path_length_over_ten_metres_plus_the_finish() {
     let (dense, steps) = autopilot_lap("classic");
     let positions: Vec<_> = dense.iter().map(Telemetry::position).collect();
-    let path = DemoPath::resample(&positions, 0.1, "autopilot").unwrap();
+    let path = ReferencePath::resample(&positions, 0.1, "autopilot").unwrap();
     let mut reward = ProgressReward::new(&path, RewardConfig::default());
     let (mut progress, mut finish, mut end) = (0.0, 0.0, None);
     for telemetry in &steps {
@@ -52,7 +52,7 @@ fn a_clean_lap_earns_the_path_length_over_ten_metres_plus_the_finish() {
 fn a_crash_and_stall_ends_the_episode_for_lack_of_progress() {
     let track = Arc::new(Track::find("oval").unwrap());
     let (dense, _) = autopilot_lap("oval");
-    let path = DemoPath::resample(
+    let path = ReferencePath::resample(
         &dense.iter().map(Telemetry::position).collect::<Vec<_>>(),
         0.1,
         "autopilot",
@@ -86,10 +86,10 @@ fn a_crash_and_stall_ends_the_episode_for_lack_of_progress() {
 
 /// A straight along +x with a detour of `depth` metres: at x = 0 the path goes `depth` north,
 /// 5 m east and back south, then on east.
-fn detour(depth: f64) -> DemoPath {
+fn detour(depth: f64) -> ReferencePath {
     let mut corners = vec![[-50.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, depth]];
     corners.extend([[5.0, 0.0, depth], [5.0, 0.0, 0.0], [50.0, 0.0, 0.0]]);
-    DemoPath::resample(&corners, 0.1, "detour").unwrap()
+    ReferencePath::resample(&corners, 0.1, "detour").unwrap()
 }
 
 #[test]
@@ -124,7 +124,7 @@ fn committed_paths_follow_their_tracks() {
             "{}/tracks/paths/{name}.path.json",
             env!("CARGO_MANIFEST_DIR")
         );
-        let path = DemoPath::load(std::path::Path::new(&file)).unwrap();
+        let path = ReferencePath::load(std::path::Path::new(&file)).unwrap();
         let track = Track::find(name).unwrap();
         assert!(
             (path.length - track.race_length).abs() < 0.01 * track.race_length,

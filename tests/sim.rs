@@ -330,6 +330,7 @@ fn check_live_prints_lidar_speed_and_timings_of_the_sim_window() {
     assert_eq!(frames.len(), 30);
     let last = &frames[29];
     assert_eq!(last["lidar"].as_array().unwrap().len(), 19);
+    assert_eq!(last["observation"].as_array().unwrap().len(), 1 + 4 * 19);
     assert!(
         last["speed"].as_f64().unwrap() > 0.0,
         "the autopilot drives: {last}"
@@ -389,7 +390,7 @@ fn record_writes_the_resampled_lap_from_a_telemetry_feed() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let path = reward::DemoPath::load(&file).unwrap();
+    let path = reward::ReferencePath::load(&file).unwrap();
     let race = tracks::Track::find("oval").unwrap().race_length;
     assert!(
         (path.length - race).abs() < 0.03 * race,

@@ -4,9 +4,9 @@
 //! (window capture, recorded sequences), the pixel lidar and the grey frame stack
 //!. It links no libtorch and type-checks for Windows.
 
+pub mod agent_view;
 mod frame;
 pub mod lidar;
-pub mod picture;
 pub mod sequence;
 pub mod stack;
 pub mod window;

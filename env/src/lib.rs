@@ -51,7 +51,7 @@ pub struct Observation {
 
 /// A named run of floats inside [`Observation::floats`].
 #[derive(Clone, Debug, PartialEq)]
-pub struct Segment {
+pub struct ObservationSegment {
     pub name: String,
     pub len: usize,
 }
@@ -76,7 +76,7 @@ impl ImageShape {
 /// What the observation holds, in order.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct ObservationSpace {
-    pub segments: Vec<Segment>,
+    pub segments: Vec<ObservationSegment>,
     pub images: Option<ImageShape>,
 }
 
@@ -85,7 +85,7 @@ impl ObservationSpace {
         Self {
             segments: segments
                 .iter()
-                .map(|&(name, len)| Segment {
+                .map(|&(name, len)| ObservationSegment {
                     name: name.to_owned(),
                     len,
                 })
@@ -101,7 +101,7 @@ impl ObservationSpace {
 
     /// The same space with `name` (`len` floats) appended.
     pub fn and(mut self, name: &str, len: usize) -> Self {
-        self.segments.push(Segment {
+        self.segments.push(ObservationSegment {
             name: name.to_owned(),
             len,
         });

@@ -8,11 +8,11 @@ use std::time::{Duration, Instant};
 
 use capture::{CaptureMethod, Frame, WindowCapture};
 use control::{Action, Controller, KeyboardConfig, KeyboardController};
-use reward::{DemoPath, ProgressReward, Received, TelemetryClient, TelemetryError};
+use reward::{ProgressReward, Received, ReferencePath, TelemetryClient, TelemetryError};
 use serde::{Deserialize, Serialize};
 use tracks::Track;
 
-use super::observation::{Observer, Pipeline};
+use super::observation::{ObservationBuilder, Pipeline};
 use super::realtime::{Observed, RealTimeInterface, RunningStats};
 use super::sim::RacingSettings;
 use super::{ActionSpace, EnvError, Info, Observation, ObservationSpace};
@@ -99,7 +99,7 @@ pub struct LiveConfig {
     pub window: Option<String>,
     /// The telemetry feed.
     pub telemetry: String,
-    /// The map's demonstration path (`rtrl record` writes one). With the sim profile it may be
+    /// The map's reference path (`rtrl record` writes one). With the sim profile it may be
     /// left out: the autopilot's lap of `track` is used; with trackmania it defaults to the
     /// `map`'s file, `tracks/paths/MAP.path.json`.
     pub path: Option<PathBuf>,
@@ -147,25 +147,25 @@ impl LiveConfig {
 
     /// The reward's path: the configured file, the map's, or for the sim profile the
     /// autopilot's lap.
-    pub fn demonstration(&self) -> Result<DemoPath, EnvError> {
+    pub fn reference_path(&self) -> Result<ReferencePath, EnvError> {
         match (&self.path, &self.map, self.profile) {
-            (Some(path), _, _) => Ok(DemoPath::load(path)?),
+            (Some(path), _, _) => Ok(ReferencePath::load(path)?),
             (None, _, LiveProfile::Sim) => {
-                super::sim::demonstration(&Arc::new(Track::find(&self.track)?))
+                super::sim::reference_path(&Arc::new(Track::find(&self.track)?))
             }
             (None, Some(map), LiveProfile::Trackmania) => {
                 let path = Self::map_path(map);
                 if !path.exists() {
                     return Err(EnvError::Setup(format!(
-                        "no demonstration path for map {map:?} at {}: drive one lap of it with \
+                        "no reference path for map {map:?} at {}: drive one lap of it with \
                          `rtrl record --map {map}` first",
                         path.display()
                     )));
                 }
-                Ok(DemoPath::load(&path)?)
+                Ok(ReferencePath::load(&path)?)
             }
             (None, None, LiveProfile::Trackmania) => Err(EnvError::Setup(
-                "no demonstration path for the map: drive one lap with `rtrl record --map MAP` \
+                "no reference path for the map: drive one lap with `rtrl record --map MAP` \
                  and set `map = \"MAP\"` (or `path`) in [live]"
                     .into(),
             )),
@@ -203,7 +203,7 @@ pub struct LiveRacing {
 /// What observing needs: the window, the observation builder, the reward and their timings.
 struct Sight {
     window: WindowCapture,
-    observer: Observer,
+    observer: ObservationBuilder,
     reward: ProgressReward,
     timings: ObserveTimings,
 }
@@ -257,8 +257,8 @@ impl LiveRacing {
                 config.profile.feed_hint()
             )));
         }
-        let path = config.demonstration()?;
-        let observer = Observer::new(
+        let path = config.reference_path()?;
+        let observer = ObservationBuilder::new(
             settings.pipeline,
             &settings.lidar,
             &settings.images,

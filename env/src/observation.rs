@@ -38,7 +38,7 @@ impl std::str::FromStr for Pipeline {
 /// Turns one frame and the telemetry that goes with it into an observation (without the action
 /// buffer). Reset fills the history with the first frame; each later frame replaces the oldest.
 #[derive(Clone, Debug)]
-pub enum Observer {
+pub enum ObservationBuilder {
     Lidar {
         lidar: Lidar,
         history: LidarHistory,
@@ -51,7 +51,7 @@ pub enum Observer {
     },
 }
 
-impl Observer {
+impl ObservationBuilder {
     pub fn new(
         pipeline: Pipeline,
         lidar: &LidarConfig,
@@ -76,6 +76,28 @@ impl Observer {
         })
     }
 
+    /// The newest lidar scan in pixels, and its lidar (lidar pipeline): what `rtrl check`
+    /// draws.
+    pub fn newest_scan(&self) -> Option<(&Lidar, Vec<f32>)> {
+        match self {
+            Self::Lidar {
+                lidar,
+                scan,
+                per_pixel,
+                ..
+            } => Some((lidar, scan.iter().map(|beam| beam / per_pixel).collect())),
+            Self::Images { .. } => None,
+        }
+    }
+
+    /// The frame stack (image pipeline).
+    pub fn stack(&self) -> Option<&FrameStack> {
+        match self {
+            Self::Images { stack } => Some(stack),
+            Self::Lidar { .. } => None,
+        }
+    }
+
     pub fn pipeline(&self) -> Pipeline {
         match self {
             Self::Lidar { .. } => Pipeline::Lidar,
@@ -83,7 +105,7 @@ impl Observer {
         }
     }
 
-    /// The layout of what [`Observer::observe`] returns.
+    /// The layout of what [`ObservationBuilder::observe`] returns.
     pub fn space(&self) -> ObservationSpace {
         match self {
             Self::Lidar { history, .. } => {

@@ -9,16 +9,16 @@ use capture::{LidarConfig, RgbaPixels, StackConfig};
 use control::Action;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use reward::{DemoPath, ProgressReward, RewardConfig};
+use reward::{ProgressReward, ReferencePath, RewardConfig};
 use serde::{Deserialize, Serialize};
 use tracks::render::Renderer;
 use tracks::{Autopilot, CarParams, StartSpread, Track, World};
 
-use super::observation::{ActionBuffer, Observer, Pipeline};
+use super::observation::{ActionBuffer, ObservationBuilder, Pipeline};
 use super::realtime::RealTimeConfig;
 use super::{ActionSpace, Env, EnvError, Info, Observation, ObservationSpace, Step, check_action};
 
-/// Metres between the demonstration path's points.
+/// Metres between the reference path's points.
 const PATH_SPACING: f64 = 0.1;
 /// Longest autopilot lap tried when making a track's demonstration.
 const DEMONSTRATION_SECONDS: f64 = 900.0;
@@ -74,7 +74,7 @@ pub struct SimEnv {
     renderer: Renderer,
     /// Full frame for the image pipeline (the lidar shades only the pixels it reads).
     frame: Vec<u8>,
-    observer: Observer,
+    observer: ObservationBuilder,
     reward: ProgressReward,
     actions: ActionBuffer,
     /// The action applied during the previous step, then those chosen but not applied yet.
@@ -96,8 +96,8 @@ impl SimEnv {
                 lateral: config.start_lateral,
                 heading: config.start_heading.to_radians(),
             });
-        let path = demonstration(&track)?;
-        let observer = Observer::new(
+        let path = reference_path(&track)?;
+        let observer = ObservationBuilder::new(
             settings.pipeline,
             &settings.lidar,
             &settings.images,
@@ -155,19 +155,19 @@ impl SimEnv {
     }
 }
 
-/// The track's demonstration path: the autopilot's lap, recorded from the world's telemetry
+/// The track's reference path: the autopilot's lap, recorded from the world's telemetry
 /// and resampled as `rtrl record` does.
-pub fn demonstration(track: &Arc<Track>) -> Result<DemoPath, EnvError> {
+pub fn reference_path(track: &Arc<Track>) -> Result<ReferencePath, EnvError> {
     let mut world = World::new(track.clone(), CarParams::default());
     let positions = Autopilot::new(&world)
-        .demonstration(&mut world, DEMONSTRATION_SECONDS)
+        .record_lap(&mut world, DEMONSTRATION_SECONDS)
         .ok_or_else(|| {
             EnvError::Setup(format!(
                 "the autopilot cannot finish track {} to record its demonstration",
                 track.name
             ))
         })?;
-    Ok(DemoPath::resample(
+    Ok(ReferencePath::resample(
         &positions,
         PATH_SPACING,
         &format!("rtrl autopilot, track {}", track.name),

@@ -1,6 +1,7 @@
 //! Adam (Kingma & Ba 2015) over a variable store, with its moments in plain tensors so that a
 //! checkpoint can save and restore them exactly (tch's optimiser keeps them out of reach).
 
+use crate::checkpoint::StateError;
 use std::collections::HashMap;
 
 use tch::{Tensor, nn};
@@ -103,7 +104,7 @@ impl Adam {
         &mut self,
         prefix: &str,
         saved: &HashMap<String, Tensor>,
-    ) -> Result<(), String> {
+    ) -> Result<(), StateError> {
         let fetch = |name: String| saved.get(&name).ok_or(name);
         let steps = fetch(format!("{prefix}steps"))?;
         for slot in &mut self.slots {
@@ -114,7 +115,11 @@ impl Adam {
                 (&mut slot.second_moment, second),
             ] {
                 if value.size() != moment.size() {
-                    return Err(format!("{prefix}{} (shape {:?})", slot.name, value.size()));
+                    return Err(StateError(format!(
+                        "{prefix}{} (shape {:?})",
+                        slot.name,
+                        value.size()
+                    )));
                 }
                 tch::no_grad(|| moment.copy_(value));
             }

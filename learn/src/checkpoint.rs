@@ -28,6 +28,24 @@ pub enum CheckpointError {
     Write(#[from] RunFolderError),
 }
 
+/// Saved state (of networks, optimisers or the memory) that does not fit what loads it: the
+/// first tensor missing or of another shape.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct StateError(pub String);
+
+impl From<String> for StateError {
+    fn from(reason: String) -> Self {
+        Self(reason)
+    }
+}
+
+impl From<&str> for StateError {
+    fn from(reason: &str) -> Self {
+        Self(reason.into())
+    }
+}
+
 /// A tensor's bytes, as safetensors writes them (little-endian, row-major).
 struct Bytes {
     dtype: Dtype,

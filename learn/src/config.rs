@@ -7,6 +7,12 @@ use env::EnvKind;
 use policy::{CnnShape, InputShape};
 use serde::{Deserialize, Serialize};
 
+/// A `[learner]` or `[train]` setting that cannot be right, or networks that do not fit the
+/// observations.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct ConfigError(pub String);
+
 /// Which algorithm learns.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -76,20 +82,24 @@ pub struct LearnerConfig {
 }
 
 impl LearnerConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if self.batch_size == 0 || self.hidden.iter().any(|&width| width <= 0) {
-            return Err("[learner] batch_size and every hidden width must be positive".into());
-        }
-        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.tau) {
-            return Err(format!(
-                "[learner] gamma = {} and tau = {} must lie in [0, 1]",
-                self.gamma, self.tau
+            return Err(ConfigError(
+                "[learner] batch_size and every hidden width must be positive".into(),
             ));
         }
-        if self.alpha <= 0.0 || self.learning_rate <= 0.0 {
-            return Err("[learner] alpha and learning_rate must be positive".into());
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.tau) {
+            return Err(ConfigError(format!(
+                "[learner] gamma = {} and tau = {} must lie in [0, 1]",
+                self.gamma, self.tau
+            )));
         }
-        self.cnn.validate()
+        if self.alpha <= 0.0 || self.learning_rate <= 0.0 {
+            return Err(ConfigError(
+                "[learner] alpha and learning_rate must be positive".into(),
+            ));
+        }
+        self.cnn.validate().map_err(|e| ConfigError(e.0))
     }
 
     /// The networks this config builds for observations of `input`.
@@ -156,25 +166,29 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if self.memory_size == 0 || self.report_every == 0 {
-            return Err("[train] memory_size and report_every must be positive".into());
-        }
-        if !(self.updates_per_step >= 0.0 && self.updates_per_step.is_finite()) {
-            return Err(format!(
-                "[train] updates_per_step = {} must be a number ≥ 0",
-                self.updates_per_step
+            return Err(ConfigError(
+                "[train] memory_size and report_every must be positive".into(),
             ));
         }
+        if !(self.updates_per_step >= 0.0 && self.updates_per_step.is_finite()) {
+            return Err(ConfigError(format!(
+                "[train] updates_per_step = {} must be a number ≥ 0",
+                self.updates_per_step
+            )));
+        }
         if self.eval_every == 0 || self.checkpoint_every == 0 {
-            return Err("[train] eval_every and checkpoint_every must be positive".into());
+            return Err(ConfigError(
+                "[train] eval_every and checkpoint_every must be positive".into(),
+            ));
         }
         if !self.demonstrations.is_empty() && (self.env != EnvKind::Sim || self.delayed) {
-            return Err(
+            return Err(ConfigError(
                 "[train] demonstrations are recorded drives of the racing env: they need \
                  env = \"sim\" and no delays (a recording does not know its delays)"
                     .into(),
-            );
+            ));
         }
         Ok(())
     }

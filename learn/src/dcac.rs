@@ -3,12 +3,14 @@
 //! their buffers that were chosen from x₀ on are resampled with the current policy (giving
 //! x*ᵢ), which is only sound while those actions cannot have influenced what xᵢ shows.
 
+use crate::BuildError;
+use crate::config::ConfigError;
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
 use super::learner::{Learner, NetworkState, Networks, UpdateReport};
 use super::memory::{ReplayMemory, Windows};
-use super::model::{Observations, VCritic};
+use super::model::{ObservationBatch, VCritic};
 use crate::config::{Algorithm, LearnerConfig};
 use env::ObservationSpace;
 use policy::InputShape;
@@ -132,22 +134,23 @@ impl Dcac {
         action_dim: usize,
         config: LearnerConfig,
         device: Device,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, BuildError> {
         let buffer = BufferLayout::find(space, action_dim).ok_or_else(|| {
-            format!(
+            ConfigError(format!(
                 "RTAC and DCAC resample the action buffer, and this observation has none ({space})"
-            )
+            ))
         })?;
         let window = match config.algorithm {
             Algorithm::Rtac => 1,
             Algorithm::Dcac => buffer.len,
-            Algorithm::Sac => return Err("Dcac::new is for algorithm rtac or dcac".into()),
+            Algorithm::Sac => {
+                return Err(ConfigError("Dcac::new is for algorithm rtac or dcac".into()).into());
+            }
         };
         let architecture = config.architecture(InputShape::from(space));
         let nets = Networks::new(&architecture, action_dim, &config, device, |path| {
             VCritic::new(path, &architecture)
-        })
-        .map_err(|e| e.to_string())?;
+        })?;
         Ok(Self {
             config,
             nets,
@@ -165,7 +168,7 @@ impl Dcac {
     /// then each x*ᵢ is xᵢ with the i newest buffered actions — a₀ … a_{i−1}, chosen from x₀
     /// on — replaced by a*₀ … a*_{i−1}, and a*ᵢ ~ π(·|x*ᵢ). Gradients flow through the a*.
     /// Only the floats change: the images of x*ᵢ are those of xᵢ.
-    fn resample(&self, windows: &Windows) -> (Observations, Tensor) {
+    fn resample(&self, windows: &Windows) -> (ObservationBatch, Tensor) {
         let mut state = windows.first.shallow_clone();
         let mut resampled = Vec::with_capacity(self.window);
         let mut log_probs = Vec::with_capacity(self.window);
@@ -182,7 +185,7 @@ impl Dcac {
         (states, Tensor::stack(&log_probs, 1))
     }
 
-    fn min_v(critics: &[VCritic; 2], states: &Observations) -> Tensor {
+    fn min_v(critics: &[VCritic; 2], states: &ObservationBatch) -> Tensor {
         critics[0]
             .forward(states)
             .minimum(&critics[1].forward(states))
@@ -366,11 +369,11 @@ mod tests {
         ])
         .view([1, 3, 6]);
         let windows = Windows {
-            first: Observations {
+            first: ObservationBatch {
                 floats: x,
                 images: None,
             },
-            next: Observations {
+            next: ObservationBatch {
                 floats: next,
                 images: None,
             },

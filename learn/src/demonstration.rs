@@ -13,12 +13,12 @@ use std::path::Path;
 
 use capture::Sequence;
 use capture::sequence::SequenceError;
-use reward::{DemoPath, ProgressReward, Telemetry};
+use reward::{ProgressReward, ReferencePath, Telemetry};
 
 use super::memory::{ReplayMemory, Transition};
-use env::observation::{ActionBuffer, Observer};
+use env::observation::{ActionBuffer, ObservationBuilder};
 use env::sim::RacingSettings;
-use env::{DriveSummary as DemonstrationSummary, EnvError, Observation};
+use env::{DriveSummary, EnvError, Observation};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DemonstrationError {
@@ -41,8 +41,8 @@ pub fn prefill(
     memory: &mut ReplayMemory,
     dir: &Path,
     settings: &RacingSettings,
-    path: &DemoPath,
-) -> Result<DemonstrationSummary, DemonstrationError> {
+    path: &ReferencePath,
+) -> Result<DriveSummary, DemonstrationError> {
     let sequence = Sequence::open(dir)?;
     let name = dir.display().to_string();
     let records = sequence.records().to_vec();
@@ -62,7 +62,7 @@ pub fn prefill(
             })
     };
     let meta = sequence.meta();
-    let mut observer = Observer::new(
+    let mut observer = ObservationBuilder::new(
         settings.pipeline,
         &settings.lidar,
         &settings.images,
@@ -80,7 +80,7 @@ pub fn prefill(
         observer.reset(&sequence.frame(0)?, &telemetry(0)?)?,
         &actions,
     );
-    let mut summary = DemonstrationSummary::default();
+    let mut summary = DriveSummary::default();
     for k in 0..records.len() - 1 {
         let next_telemetry = telemetry(k + 1)?;
         let action = records[k].action.unwrap_or([

@@ -11,6 +11,7 @@ use tch::{Device, Kind, Tensor, nn};
 use super::adam::Adam;
 use super::memory::ReplayMemory;
 use super::model::Actor;
+use crate::checkpoint::StateError;
 use crate::config::{Architecture, LearnerConfig};
 use env::Observation;
 
@@ -44,7 +45,7 @@ pub trait Learner {
         self.networks().state()
     }
     /// Restores [`Learner::state`]; names the first tensor that is missing or of another shape.
-    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), StateError> {
         self.networks_mut().load_state(saved)
     }
     /// The actor's weights alone: what `rtrl run` needs.
@@ -57,7 +58,7 @@ pub trait Learner {
 pub trait NetworkState {
     fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32>;
     fn state(&self) -> Vec<(String, Tensor)>;
-    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String>;
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), StateError>;
     fn policy_state(&self) -> Vec<(String, Tensor)>;
 }
 
@@ -204,7 +205,7 @@ impl<C> NetworkState for Networks<C> {
         state
     }
 
-    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+    fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), StateError> {
         for (prefix, store) in self.stores() {
             load_store(store, &format!("{prefix}."), saved)?;
         }
@@ -225,16 +226,16 @@ pub fn load_store(
     store: &nn::VarStore,
     prefix: &str,
     saved: &HashMap<String, Tensor>,
-) -> Result<(), String> {
+) -> Result<(), StateError> {
     for (name, mut tensor) in store.variables() {
         let key = format!("{prefix}{name}");
         let value = saved.get(&key).ok_or_else(|| format!("{key} is missing"))?;
         if value.size() != tensor.size() {
-            return Err(format!(
+            return Err(StateError(format!(
                 "{key} has shape {:?}, this network {:?}",
                 value.size(),
                 tensor.size()
-            ));
+            )));
         }
         tch::no_grad(|| tensor.copy_(value));
     }

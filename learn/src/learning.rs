@@ -111,11 +111,11 @@ impl Learning {
         self.counters = parse_json(&file, COUNTERS_KEY)?;
         self.learner
             .load_state(&file.tensors)
-            .map_err(|reason| file.mismatch(reason))?;
+            .map_err(|reason| file.mismatch(reason.0))?;
         let memory = TensorFile::read(&self.dir.join(MEMORY_FILE))?;
         self.memory
             .load_state(&memory.tensors)
-            .map_err(|reason| memory.mismatch(reason))?;
+            .map_err(|reason| memory.mismatch(reason.0))?;
         let memory_counters: Counters = parse_json(&memory, COUNTERS_KEY)?;
         if memory_counters != self.counters {
             return Err(memory

@@ -4,12 +4,13 @@
 //! its real x′; `end` marks both, so windows know where an episode stops. Image stacks are kept
 //! as their frames, each frame once ([`FrameStore`]), and rebuilt when sampled.
 
+use crate::checkpoint::StateError;
 use std::collections::HashMap;
 
 use rand::{Rng, RngExt};
 use tch::{Device, Kind, Tensor};
 
-use super::model::Observations;
+use super::model::ObservationBatch;
 use env::{Delays, ImageShape, Observation};
 use policy::InputShape;
 
@@ -32,10 +33,10 @@ pub struct Transition<'a> {
 /// rewards and terminals (1 where the episode ended by the world's rules).
 #[derive(Debug)]
 pub struct Batch {
-    pub observations: Observations,
+    pub observations: ObservationBatch,
     pub actions: Tensor,
     pub rewards: Tensor,
-    pub next_observations: Observations,
+    pub next_observations: ObservationBatch,
     pub terminals: Tensor,
 }
 
@@ -44,9 +45,9 @@ pub struct Batch {
 #[derive(Debug)]
 pub struct Windows {
     /// x₀, `[B, …]`.
-    pub first: Observations,
+    pub first: ObservationBatch,
     /// x₁ … x_K, `[B, K, …]`.
-    pub next: Observations,
+    pub next: ObservationBatch,
     /// a₀ … a_{K−1}, `[B, K, act]`.
     pub actions: Tensor,
     /// r₀ … r_{K−1}, `[B, K]`.
@@ -221,7 +222,11 @@ impl FrameStore {
     }
 
     /// Restores [`FrameStore::state`], the steps' ids into slots 0 … len−1.
-    fn load_state(&mut self, saved: &HashMap<String, Tensor>, len: usize) -> Result<(), String> {
+    fn load_state(
+        &mut self,
+        saved: &HashMap<String, Tensor>,
+        len: usize,
+    ) -> Result<(), StateError> {
         let get = |name: &str| saved.get(name).ok_or(format!("`{name}` is missing"));
         let range = get("frame_ids")?;
         let (oldest, stored) = (
@@ -231,11 +236,11 @@ impl FrameStore {
         let frames = get("frames")?;
         let (held, side) = ((stored - oldest) as i64, self.shape.side as i64);
         if held > self.capacity as i64 || frames.size() != [held, side, side] {
-            return Err(format!(
+            return Err(StateError(format!(
                 "`frames` has shape {:?}, this memory holds at most {} frames of {side}×{side}",
                 frames.size(),
                 self.capacity
-            ));
+            )));
         }
         let bytes = Vec::<u8>::try_from(frames.flatten(0, -1)).map_err(|e| e.to_string())?;
         self.frames = vec![0; self.frame_len() * (stored.min(self.capacity as u64) as usize)];
@@ -251,10 +256,10 @@ impl FrameStore {
         ] {
             let rows = get(name)?;
             if rows.size() != [len as i64, depth as i64] {
-                return Err(format!(
+                return Err(StateError(format!(
                     "`{name}` has shape {:?}, expected [{len}, {depth}]",
                     rows.size()
-                ));
+                )));
             }
             let ids = Vec::<i64>::try_from(rows.flatten(0, -1)).map_err(|e| e.to_string())?;
             for (slot, id) in target.iter_mut().zip(ids) {
@@ -416,13 +421,13 @@ impl ReplayMemory {
     }
 
     /// x (or x′ when `next`) of the steps at `slots`: floats and image stacks.
-    fn observations_at(&self, slots: &[usize], next: bool, device: Device) -> Observations {
+    fn observations_at(&self, slots: &[usize], next: bool, device: Device) -> ObservationBatch {
         let floats = if next {
             &self.next_observations
         } else {
             &self.observations
         };
-        Observations {
+        ObservationBatch {
             floats: Self::gather(floats, self.observation_dim, slots, device),
             images: self
                 .frames
@@ -483,7 +488,7 @@ impl ReplayMemory {
         let next = self.observations_at(&steps, true, device);
         Windows {
             first: self.observations_at(&first, false, device),
-            next: Observations {
+            next: ObservationBatch {
                 floats: per_step(next.floats),
                 images: next.images.map(per_step),
             },
@@ -517,22 +522,22 @@ impl ReplayMemory {
 
     /// Restores [`ReplayMemory::state`] (the steps into slots 0 … len−1); says what does not
     /// fit otherwise.
-    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), String> {
+    pub fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), StateError> {
         let fill = saved.get("fill").ok_or("`fill` is missing")?;
         let len = fill.int64_value(&[0]) as usize;
         if len > self.capacity {
-            return Err(format!(
+            return Err(StateError(format!(
                 "it holds {len} transitions, more than this run's memory_size {}",
                 self.capacity
-            ));
+            )));
         }
         for (name, width, target) in self.arrays_mut() {
             let rows = saved.get(name).ok_or(format!("`{name}` is missing"))?;
             if rows.size() != [len as i64, width as i64] {
-                return Err(format!(
+                return Err(StateError(format!(
                     "`{name}` has shape {:?}, expected [{len}, {width}]",
                     rows.size()
-                ));
+                )));
             }
             let values = Vec::<f32>::try_from(rows.flatten(0, -1)).map_err(|e| e.to_string())?;
             target[..len * width].copy_from_slice(&values);
@@ -540,7 +545,9 @@ impl ReplayMemory {
         match &mut self.frames {
             Some(frames) => frames.load_state(saved, len)?,
             None if saved.contains_key("frames") => {
-                return Err("it stores image stacks, and this run's observations have none".into());
+                return Err(StateError(
+                    "it stores image stacks, and this run's observations have none".into(),
+                ));
             }
             None => {}
         }
@@ -617,11 +624,11 @@ mod tests {
         let too_small = ReplayMemory::new(2, InputShape::floats(2), 1)
             .load_state(&saved)
             .unwrap_err();
-        assert!(too_small.contains("memory_size 2"), "{too_small}");
+        assert!(too_small.0.contains("memory_size 2"), "{too_small}");
         let wider = ReplayMemory::new(3, InputShape::floats(5), 1)
             .load_state(&saved)
             .unwrap_err();
-        assert!(wider.contains("observations"), "{wider}");
+        assert!(wider.0.contains("observations"), "{wider}");
     }
 
     #[test]
@@ -778,7 +785,7 @@ mod tests {
         let lidar_run = ReplayMemory::new(6, InputShape::floats(1), 1)
             .load_state(&saved)
             .unwrap_err();
-        assert!(lidar_run.contains("image stacks"), "{lidar_run}");
+        assert!(lidar_run.0.contains("image stacks"), "{lidar_run}");
 
         // Stacks that share no frame need more frames than the ring holds: the oldest steps
         // go with their frames, and what remains is still exact.

@@ -12,12 +12,12 @@ use crate::config::Architecture;
 /// A batch of observations as the networks take them: floats `[…, floats]` and grey images
 /// `[…, depth, side, side]` as bytes (the encoder divides them by 256).
 #[derive(Debug)]
-pub struct Observations {
+pub struct ObservationBatch {
     pub floats: Tensor,
     pub images: Option<Tensor>,
 }
 
-impl Observations {
+impl ObservationBatch {
     /// One observation of `shape` as a batch of one.
     pub fn one(observation: &Observation, shape: &InputShape, device: Device) -> Self {
         let images = shape.images.map(|images| {
@@ -110,7 +110,7 @@ impl Encoder {
     }
 
     /// `[…, width]` features of observations with any leading dimensions.
-    pub fn forward(&self, x: &Observations) -> Tensor {
+    pub fn forward(&self, x: &ObservationBatch) -> Tensor {
         let (Some(cnn), Some(images)) = (&self.cnn, &x.images) else {
             assert!(
                 self.cnn.is_none(),
@@ -168,7 +168,7 @@ impl Body {
         }
     }
 
-    fn forward(&self, x: &Observations, extra: Option<&Tensor>) -> Tensor {
+    fn forward(&self, x: &ObservationBatch, extra: Option<&Tensor>) -> Tensor {
         let features = self.encoder.forward(x);
         let features = match extra {
             Some(extra) => Tensor::cat(&[&features, extra], -1),
@@ -198,7 +198,7 @@ impl Actor {
         }
     }
 
-    fn gaussian(&self, observation: &Observations) -> (Tensor, Tensor) {
+    fn gaussian(&self, observation: &ObservationBatch) -> (Tensor, Tensor) {
         let features = self.body.forward(observation, None);
         let log_std = self
             .log_std
@@ -210,7 +210,7 @@ impl Actor {
     /// A reparameterised sample a = tanh(μ + σε) and its log-probability
     /// log π(a|s) = Σ [log N(u; μ, σ) − log(1 − tanh²u)] (SAC, Haarnoja et al. 2018, eq. 21),
     /// with log(1 − tanh²u) = 2(log 2 − u − softplus(−2u)) for numerical stability.
-    pub fn sample(&self, observation: &Observations) -> (Tensor, Tensor) {
+    pub fn sample(&self, observation: &ObservationBatch) -> (Tensor, Tensor) {
         let (mean, log_std) = self.gaussian(observation);
         let noise = mean.randn_like();
         let u = &mean + log_std.exp() * &noise;
@@ -224,14 +224,14 @@ impl Actor {
     }
 
     /// The policy's mode, tanh(μ): what evaluation and `rtrl run` drive with.
-    pub fn deterministic(&self, observation: &Observations) -> Tensor {
+    pub fn deterministic(&self, observation: &ObservationBatch) -> Tensor {
         self.gaussian(observation).0.tanh()
     }
 
     /// The action for one observation, sampled or the mode.
     pub fn act(&self, observation: &Observation, deterministic: bool, device: Device) -> Vec<f32> {
         tch::no_grad(|| {
-            let input = Observations::one(observation, &self.input, device);
+            let input = ObservationBatch::one(observation, &self.input, device);
             let action = if deterministic {
                 self.deterministic(&input)
             } else {
@@ -260,7 +260,7 @@ impl QCritic {
     }
 
     /// Q(s, a), shape `[batch]`.
-    pub fn forward(&self, observation: &Observations, action: &Tensor) -> Tensor {
+    pub fn forward(&self, observation: &ObservationBatch, action: &Tensor) -> Tensor {
         self.out
             .forward(&self.body.forward(observation, Some(action)))
             .squeeze_dim(-1)
@@ -284,7 +284,7 @@ impl VCritic {
     }
 
     /// V(x) over any leading dimensions: `[…]`.
-    pub fn forward(&self, observation: &Observations) -> Tensor {
+    pub fn forward(&self, observation: &ObservationBatch) -> Tensor {
         self.out
             .forward(&self.body.forward(observation, None))
             .squeeze_dim(-1)

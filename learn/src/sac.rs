@@ -7,7 +7,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::learner::{Learner, NetworkState, Networks, UpdateReport};
 use super::memory::{Batch, ReplayMemory};
-use super::model::{Observations, QCritic};
+use super::model::{ObservationBatch, QCritic};
 use crate::config::LearnerConfig;
 use policy::InputShape;
 
@@ -35,7 +35,7 @@ impl Sac {
     }
 
     /// min_j Q_j(s, a) of a pair of critics.
-    fn min_q(critics: &[QCritic; 2], observation: &Observations, action: &Tensor) -> Tensor {
+    fn min_q(critics: &[QCritic; 2], observation: &ObservationBatch, action: &Tensor) -> Tensor {
         critics[0]
             .forward(observation, action)
             .minimum(&critics[1].forward(observation, action))

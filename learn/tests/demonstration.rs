@@ -7,7 +7,7 @@ use std::time::Instant;
 use capture::{Frame, Sequence, SequenceWriter};
 use env::observation::Pipeline;
 use env::record_autopilot;
-use env::sim::{RacingSettings, SimConfig, SimEnv, demonstration};
+use env::sim::{RacingSettings, SimConfig, SimEnv, reference_path};
 use env::{Env, Observation};
 use learn::ReplayMemory;
 use learn::demonstration::{DemonstrationError, prefill};
@@ -47,7 +47,7 @@ fn replays_exactly(pipeline: Pipeline) {
 
     let space = env.observation_space();
     let mut memory = ReplayMemory::new(5_000, InputShape::from(&space), 3);
-    let path = demonstration(env.world().track()).unwrap();
+    let path = reference_path(env.world().track()).unwrap();
     let replayed = prefill(&mut memory, &recorded, &settings, &path).unwrap();
     assert_eq!(replayed.steps, summary.steps);
     assert!(replayed.finished);
@@ -114,7 +114,7 @@ fn a_recording_without_telemetry_is_refused_by_name() {
     writer.finish().unwrap();
     let settings = RacingSettings::default();
     let track = std::sync::Arc::new(tracks::Track::find("classic").unwrap());
-    let path = demonstration(&track).unwrap();
+    let path = reference_path(&track).unwrap();
     let mut memory = ReplayMemory::new(10, InputShape::floats(83), 3);
     let error = prefill(&mut memory, &out, &settings, &path).unwrap_err();
     assert!(

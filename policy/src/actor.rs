@@ -7,7 +7,7 @@ use env::Observation;
 use rand::{Rng, RngExt};
 
 use crate::layers::{Conv2d, Dense, relu};
-use crate::shape::{CNN_STRIDE, LOG_STD_MAX, LOG_STD_MIN, PolicyShape};
+use crate::shape::{CNN_STRIDE, LOG_STD_MAX, LOG_STD_MIN, PolicyShape, ShapeError};
 
 /// One named tensor: its shape and row-major values.
 #[derive(Clone, Debug, PartialEq)]
@@ -113,7 +113,7 @@ fn layers(shape: &PolicyShape) -> Vec<Layer> {
 pub fn untrained_weights(
     shape: &PolicyShape,
     rng: &mut impl Rng,
-) -> Result<HashMap<String, Weights>, String> {
+) -> Result<HashMap<String, Weights>, ShapeError> {
     shape.validate()?;
     let mut weights = HashMap::new();
     for layer in layers(shape) {
@@ -141,18 +141,18 @@ impl Policy {
     pub fn from_weights(
         shape: PolicyShape,
         weights: &HashMap<String, Weights>,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, ShapeError> {
         shape.validate()?;
-        let take = |name: String, expected: Vec<usize>| -> Result<Vec<f32>, String> {
+        let take = |name: String, expected: Vec<usize>| -> Result<Vec<f32>, ShapeError> {
             let tensor = weights
                 .get(&name)
-                .ok_or_else(|| format!("{name} is missing"))?;
+                .ok_or_else(|| ShapeError(format!("{name} is missing")))?;
             if tensor.shape != expected || tensor.values.len() != expected.iter().product::<usize>()
             {
-                return Err(format!(
+                return Err(ShapeError(format!(
                     "{name} has shape {:?}, this network {expected:?}",
                     tensor.shape
-                ));
+                )));
             }
             Ok(tensor.values.clone())
         };
@@ -193,7 +193,7 @@ impl Policy {
     }
 
     /// An untrained actor of `shape` ([`untrained_weights`]).
-    pub fn untrained(shape: PolicyShape, rng: &mut impl Rng) -> Result<Self, String> {
+    pub fn untrained(shape: PolicyShape, rng: &mut impl Rng) -> Result<Self, ShapeError> {
         let weights = untrained_weights(&shape, rng)?;
         Self::from_weights(shape, &weights)
     }

@@ -70,7 +70,7 @@ impl PolicyFile {
             .ok_or_else(|| mismatch(format!("no `{POLICY_KEY}` entry: not an rtrl policy")))?;
         let shape: PolicyShape = serde_json::from_str(shape_json)
             .map_err(|e| mismatch(format!("its `{POLICY_KEY}` entry does not parse: {e}")))?;
-        let policy = Policy::from_weights(shape, &weights).map_err(mismatch)?;
+        let policy = Policy::from_weights(shape, &weights).map_err(|e| mismatch(e.0))?;
         Ok(Self {
             path: path.into(),
             policy,

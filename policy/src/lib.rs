@@ -26,5 +26,5 @@ mod shape;
 pub use actor::{Policy, Weights, untrained_weights};
 pub use file::{PolicyError, PolicyFile};
 pub use shape::{
-    CNN_STRIDE, CnnShape, InputShape, LOG_STD_MAX, LOG_STD_MIN, POLICY_KEY, PolicyShape,
+    CNN_STRIDE, CnnShape, InputShape, LOG_STD_MAX, LOG_STD_MIN, POLICY_KEY, PolicyShape, ShapeError,
 };

@@ -7,6 +7,11 @@ use serde::{Deserialize, Serialize};
 /// Metadata key of a policy file: its [`PolicyShape`] as JSON.
 pub const POLICY_KEY: &str = "rtrl.policy";
 
+/// A policy shape that cannot be built, or tensors that do not fit it.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct ShapeError(pub String);
+
 /// Bounds of the actor's log standard deviation. The lower one is −5 (as CleanRL's SAC), not
 /// the reference implementation's −20: on the racing task a fixed small α let the policy's
 /// entropy fall to −9, it stopped exploring, and once it had learned to stop it never tried
@@ -63,15 +68,15 @@ impl Default for CnnShape {
 pub const CNN_STRIDE: usize = 2;
 
 impl CnnShape {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ShapeError> {
         if self.channels.is_empty()
             || self.channels.len() != self.kernels.len()
             || self.channels.iter().chain(&self.kernels).any(|&v| v <= 0)
         {
-            return Err(format!(
+            return Err(ShapeError(format!(
                 "[learner.cnn] needs as many positive channels as kernels (channels {:?}, kernels {:?})",
                 self.channels, self.kernels
-            ));
+            )));
         }
         Ok(())
     }
@@ -106,18 +111,21 @@ impl PolicyShape {
     }
 
     /// The shape's own consistency: a valid CNN that fits its images.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ShapeError> {
         self.cnn.validate()?;
         if let Some(images) = self.images
             && self.cnn.output_side(images.side).is_none()
         {
-            return Err(format!(
+            return Err(ShapeError(format!(
                 "its CNN (kernels {:?}) does not fit its {}-pixel images",
                 self.cnn.kernels, images.side
-            ));
+            )));
         }
         if self.hidden.iter().any(|&width| width <= 0) {
-            return Err(format!("hidden widths {:?} must be positive", self.hidden));
+            return Err(ShapeError(format!(
+                "hidden widths {:?} must be positive",
+                self.hidden
+            )));
         }
         Ok(())
     }

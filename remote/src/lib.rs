@@ -109,19 +109,19 @@ impl Default for RemoteConfig {
 }
 
 impl RemoteConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), RemoteError> {
         if self.max_message_bytes < 1024 || self.relay_queue_bytes < self.max_message_bytes {
-            return Err(format!(
+            return Err(RemoteError::Setup(format!(
                 "[remote] max_message_bytes = {} must be ≥ 1024 and relay_queue_bytes = {} at \
                  least as large",
                 self.max_message_bytes, self.relay_queue_bytes
-            ));
+            )));
         }
         if self.worker_buffer_steps == 0 || self.batch_steps == 0 || self.publish_every == 0 {
-            return Err(
+            return Err(RemoteError::Setup(
                 "[remote] worker_buffer_steps, batch_steps and publish_every must be positive"
                     .into(),
-            );
+            ));
         }
         let positive = |x: f64| x > 0.0 && x.is_finite();
         let waits_valid = positive(self.batch_seconds)
@@ -129,11 +129,11 @@ impl RemoteConfig {
             && self.backoff_max >= self.backoff_initial
             && self.backoff_max.is_finite();
         if !waits_valid {
-            return Err(
+            return Err(RemoteError::Setup(
                 "[remote] batch_seconds and backoff_initial must be positive, backoff_max at \
                  least backoff_initial"
                     .into(),
-            );
+            ));
         }
         Ok(())
     }

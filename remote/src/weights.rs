@@ -141,7 +141,7 @@ pub fn policy(
             action_dim
         )));
     }
-    shape.validate().map_err(RemoteError::Shape)?;
+    shape.validate().map_err(|e| RemoteError::Shape(e.0))?;
     Policy::from_weights(shape, &tensors)
         .map_err(|reason| RemoteError::Weights(format!("version {}: {reason}", weights.version)))
 }

@@ -1,4 +1,4 @@
-//! Demonstration paths: the positions of one lap driven to the finish, resampled at a fixed
+//! Reference paths: the positions of one lap driven to the finish, resampled at a fixed
 //! spacing. The progress reward measures how far along such a path the car has come.
 //!
 //! # File format (`NAME.path.json`, version 1)
@@ -27,16 +27,16 @@ pub enum PathError {
         path: String,
         source: std::io::Error,
     },
-    #[error("{path} is not a valid demonstration path: {problem}")]
+    #[error("{path} is not a valid reference path: {problem}")]
     Invalid { path: String, problem: String },
-    #[error("a demonstration path needs at least two distinct positions (the car never moved?)")]
+    #[error("a reference path needs at least two distinct positions (the car never moved?)")]
     TooShort,
 }
 
 /// A resampled demonstration lap.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct DemoPath {
+pub struct ReferencePath {
     pub format: String,
     pub version: u32,
     /// Metres between consecutive points.
@@ -48,7 +48,7 @@ pub struct DemoPath {
     pub points: Vec<[f64; 3]>,
 }
 
-impl DemoPath {
+impl ReferencePath {
     /// Resamples `positions` (in driving order) every `spacing` metres along the line through
     /// them, by linear interpolation; repeated positions are skipped.
     pub fn resample(positions: &[[f64; 3]], spacing: f64, source: &str) -> Result<Self, PathError> {
@@ -158,7 +158,7 @@ mod tests {
             [1.0, 0.0, 0.0],
             [1.0, 0.0, 0.5],
         ];
-        let path = DemoPath::resample(&corner, 0.25, "test").unwrap();
+        let path = ReferencePath::resample(&corner, 0.25, "test").unwrap();
         assert_eq!(path.length, 1.5);
         let expected = [
             [0.0, 0.0, 0.0],
@@ -179,7 +179,7 @@ mod tests {
     fn a_car_that_never_moved_gives_no_path() {
         let still = [[3.0, 0.0, 4.0]; 10];
         assert!(matches!(
-            DemoPath::resample(&still, 0.1, "test"),
+            ReferencePath::resample(&still, 0.1, "test"),
             Err(PathError::TooShort)
         ));
     }
@@ -189,9 +189,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("lap.path.json");
         let line = [[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]];
-        let path = DemoPath::resample(&line, 0.1, "test").unwrap();
+        let path = ReferencePath::resample(&line, 0.1, "test").unwrap();
         path.save(&file).unwrap();
-        let back = DemoPath::load(&file).unwrap();
+        let back = ReferencePath::load(&file).unwrap();
         assert_eq!(back.points.len(), 101);
         assert_eq!(back.points[37], [3.7, 0.0, 0.0]);
         assert_eq!(
@@ -200,9 +200,9 @@ mod tests {
             "no temporary left"
         );
         std::fs::write(&file, r#"{"format":"rtrl-path","version":1}"#).unwrap();
-        let err = DemoPath::load(&file).unwrap_err().to_string();
+        let err = ReferencePath::load(&file).unwrap_err().to_string();
         assert!(
-            err.contains("lap.path.json is not a valid demonstration path"),
+            err.contains("lap.path.json is not a valid reference path"),
             "{err}"
         );
     }

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::path::{DemoPath, distance};
+use crate::path::{ReferencePath, distance};
 
 /// Every constant of the reward. Defaults are the reference system's.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
@@ -69,7 +69,7 @@ pub struct RewardBreakdown {
     pub end: Option<EpisodeEnd>,
 }
 
-/// Follows one episode along a demonstration path.
+/// Follows one episode along a reference path.
 #[derive(Clone, Debug)]
 pub struct ProgressReward {
     config: RewardConfig,
@@ -80,7 +80,7 @@ pub struct ProgressReward {
 }
 
 impl ProgressReward {
-    pub fn new(path: &DemoPath, config: RewardConfig) -> Self {
+    pub fn new(path: &ReferencePath, config: RewardConfig) -> Self {
         Self {
             config,
             points: path.points.clone(),

@@ -58,7 +58,7 @@ impl Autopilot {
     /// The telemetry positions of every physics step of a fresh lap, from the start line to the
     /// finish, decisions every 50 ms: a demonstration for the progress reward. `None` when the
     /// lap does not finish within `max_seconds`.
-    pub fn demonstration(&self, world: &mut World, max_seconds: f64) -> Option<Vec<[f64; 3]>> {
+    pub fn record_lap(&self, world: &mut World, max_seconds: f64) -> Option<Vec<[f64; 3]>> {
         world.reset();
         let mut positions = vec![world.telemetry().position()];
         while world.finish_time().is_none() {

@@ -11,7 +11,7 @@ use minifb::{Key, Window, WindowOptions};
 
 use crate::autopilot::Autopilot;
 use crate::car::CarParams;
-use crate::picture::{draw_hud, draw_text};
+use crate::drawing::{draw_hud, draw_text};
 use crate::render::{Appearance, Camera, Raster, Renderer};
 use crate::server::{ServerError, TelemetryServer};
 use crate::track::Track;

@@ -6,9 +6,9 @@
 
 pub mod autopilot;
 pub mod car;
+pub mod drawing;
 pub mod game;
 pub mod generator;
-pub mod picture;
 pub mod profile;
 pub mod render;
 pub mod server;
