@@ -15,7 +15,6 @@ use learn::run_folder::{
 };
 use learn::{EpisodeReport, UpdateStats};
 use plotters::prelude::*;
-use tracks::Track;
 use tracks::drawing::draw_map;
 use tracks::render::Raster;
 
@@ -75,7 +74,7 @@ fn plot_run(run: &Path, out: &Path) -> anyhow::Result<()> {
         println!("{}", curves.display());
         return Ok(());
     }
-    let track = Arc::new(Track::find(&config.sim.track)?);
+    let track = Arc::new(tracks::find(&config.sim.track)?);
     let limit = limit_lap_time(&config.sim.track).context("the track's limit lap")?;
     let curves = out.join("learning.png");
     draw_curves(&curves, &config.sim.track, Some(limit), &episodes, &updates)?;

@@ -13,7 +13,7 @@ use env::record_autopilot;
 use env::sim::SimConfig;
 use indicatif::{ProgressBar, ProgressStyle};
 use reward::{ReferencePath, TelemetryClient};
-use tracks::{Autopilot, CarParams, Track, World};
+use tracks::{Autopilot, CarParams, World};
 
 use crate::config::Config;
 
@@ -115,7 +115,7 @@ pub fn run(args: RecordArgs, config: &Config) -> anyhow::Result<()> {
 
 /// Positions of every physics step of the autopilot's lap, from the start to the finish.
 fn autopilot_lap(track: &str) -> anyhow::Result<Vec<[f64; 3]>> {
-    let mut world = World::new(Arc::new(Track::find(track)?), CarParams::default());
+    let mut world = World::new(Arc::new(tracks::find(track)?), CarParams::default());
     Autopilot::new(&world)
         .record_lap(&mut world, 900.0)
         .with_context(|| format!("the autopilot did not finish {track}"))

@@ -8,10 +8,10 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use capture::Frame;
 use clap::Args;
+use tracks::catalogue::BUILT_IN;
 use tracks::drawing::{draw_hud, draw_map};
 use tracks::game::{self, GameOptions};
 use tracks::render::{Appearance, Camera, Raster, Renderer};
-use tracks::track::BUILT_IN;
 use tracks::{Autopilot, CarParams, Track, World};
 
 #[derive(Args, Debug)]
@@ -79,7 +79,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         };
         return info(&names);
     }
-    let track = Arc::new(Track::find(args.track.as_deref().unwrap_or("classic"))?);
+    let track = Arc::new(tracks::find(args.track.as_deref().unwrap_or("classic"))?);
     if let Some(dir) = &args.pictures {
         return pictures(track, args.size, dir);
     }
@@ -117,7 +117,7 @@ fn info(names: &[String]) -> anyhow::Result<()> {
         "track", "length m", "limit lap s", "autopilot s", "walls"
     );
     for name in names {
-        let track = Arc::new(Track::find(name)?);
+        let track = Arc::new(tracks::find(name)?);
         let mut world = World::new(track.clone(), CarParams::default());
         let pilot = Autopilot::new(&world);
         let lap = pilot.drive_lap(&mut world, 0.05, 900.0);

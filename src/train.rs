@@ -18,7 +18,6 @@ use learn::run_folder::{
 use learn::torch_check::{self, FitReport};
 use learn::{Algorithm, EpisodeReport, LapSummary, RunLog, TrainEvent, Trainer, build_learner};
 use policy::PolicyFile;
-use tracks::Track;
 
 use crate::config::Config;
 use crate::progress::Progress;
@@ -204,7 +203,7 @@ fn prefill_demonstrations<E: Env>(trainer: &mut Trainer<E>, config: &Config) -> 
     if config.train.demonstrations.is_empty() {
         return Ok(());
     }
-    let track = Arc::new(Track::find(&config.sim.track)?);
+    let track = Arc::new(tracks::find(&config.sim.track)?);
     let path = reference_path(&track)?;
     for dir in &config.train.demonstrations {
         let summary = prefill(trainer.memory_mut(), dir, &config.racing(), &path)?;

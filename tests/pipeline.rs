@@ -25,7 +25,7 @@ fn true_scan(lidar: &Lidar, view: &tracks::render::View<'_>, track: &Track) -> V
 fn lidar_matches_the_renderers_ground_truth_within_a_pixel_on_200_frames() {
     let mut frames = 0;
     for name in ["technical", "oval"] {
-        let track = Arc::new(Track::find(name).unwrap());
+        let track = Arc::new(tracks::find(name).unwrap());
         let renderer = Renderer::standard(&track, 958, 488);
         let lidar = Lidar::new(LidarConfig::default(), 958, 488).unwrap();
         let mut world = World::new(track.clone(), CarParams::default());

@@ -3,12 +3,12 @@
 use std::sync::Arc;
 
 use reward::{EpisodeEnd, ProgressReward, ReferencePath, RewardConfig, Telemetry};
-use tracks::{Autopilot, CarParams, Track, World};
+use tracks::{Autopilot, CarParams, World};
 
 /// The autopilot's lap on `track`: the telemetry of every physics step (for the path) and of
 /// every 50 ms step (what an environment sees).
 fn autopilot_lap(track: &str) -> (Vec<Telemetry>, Vec<Telemetry>) {
-    let mut world = World::new(Arc::new(Track::find(track).unwrap()), CarParams::default());
+    let mut world = World::new(Arc::new(tracks::find(track).unwrap()), CarParams::default());
     let pilot = Autopilot::new(&world);
     let (mut dense, mut steps) = (vec![world.telemetry()], vec![]);
     while world.finish_time().is_none() {
@@ -50,7 +50,7 @@ fn a_clean_lap_earns_the_path_length_over_ten_metres_plus_the_finish() {
 
 #[test]
 fn a_crash_and_stall_ends_the_episode_for_lack_of_progress() {
-    let track = Arc::new(Track::find("oval").unwrap());
+    let track = Arc::new(tracks::find("oval").unwrap());
     let (dense, _) = autopilot_lap("oval");
     let path = ReferencePath::resample(
         &dense.iter().map(Telemetry::position).collect::<Vec<_>>(),
@@ -125,7 +125,7 @@ fn committed_paths_follow_their_tracks() {
             env!("CARGO_MANIFEST_DIR")
         );
         let path = ReferencePath::load(std::path::Path::new(&file)).unwrap();
-        let track = Track::find(name).unwrap();
+        let track = tracks::find(name).unwrap();
         assert!(
             (path.length - track.race_length).abs() < 0.01 * track.race_length,
             "{name}: {}",

@@ -189,7 +189,7 @@ fn captured_sim_window_gives_the_renderers_lidar_for_the_same_car_state() {
     use tracks::render::Renderer;
     // No autopilot and no keys: the car stands on the start line.
     let (_sim, _address) = start_sim(&["--track", "oval", "--no-hud"]);
-    let track = std::sync::Arc::new(tracks::Track::find("oval").unwrap());
+    let track = std::sync::Arc::new(tracks::find("oval").unwrap());
     let world = tracks::World::new(track.clone(), tracks::CarParams::default());
     let renderer = Renderer::standard(&track, 958, 488);
     let mut rendered = vec![0; 4 * 958 * 488];
@@ -391,7 +391,7 @@ fn record_writes_the_resampled_lap_from_a_telemetry_feed() {
         String::from_utf8_lossy(&out.stderr)
     );
     let path = reward::ReferencePath::load(&file).unwrap();
-    let race = tracks::Track::find("oval").unwrap().race_length;
+    let race = tracks::find("oval").unwrap().race_length;
     assert!(
         (path.length - race).abs() < 0.03 * race,
         "{} m recorded, race {race} m",

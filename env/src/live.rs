@@ -10,7 +10,6 @@ use capture::{CaptureMethod, Frame, WindowCapture};
 use control::{Action, Controller, KeyboardConfig, KeyboardController};
 use reward::{ProgressReward, Received, ReferencePath, TelemetryClient, TelemetryError};
 use serde::{Deserialize, Serialize};
-use tracks::Track;
 
 use super::observation::{ObservationBuilder, Pipeline};
 use super::realtime::{Observed, RealTimeInterface, RunningStats};
@@ -151,7 +150,7 @@ impl LiveConfig {
         match (&self.path, &self.map, self.profile) {
             (Some(path), _, _) => Ok(ReferencePath::load(path)?),
             (None, _, LiveProfile::Sim) => {
-                super::sim::reference_path(&Arc::new(Track::find(&self.track)?))
+                super::sim::reference_path(&Arc::new(tracks::find(&self.track)?))
             }
             (None, Some(map), LiveProfile::Trackmania) => {
                 let path = Self::map_path(map);

@@ -7,8 +7,8 @@ use std::sync::Arc;
 
 use capture::sequence::SequenceError;
 use capture::{Frame, SequenceWriter};
+use tracks::Autopilot;
 use tracks::render::Renderer;
-use tracks::{Autopilot, Track};
 
 use crate::sim::{RacingSettings, SimConfig, SimEnv};
 use crate::{Env, EnvError};
@@ -39,7 +39,7 @@ pub fn record_autopilot(
     out: &Path,
 ) -> Result<DriveSummary, RecordError> {
     let mut env = SimEnv::new(config, settings, seed)?;
-    let track = Arc::new(Track::find(&config.track).map_err(EnvError::from)?);
+    let track = Arc::new(tracks::find(&config.track).map_err(EnvError::from)?);
     let renderer = Renderer::standard(&track, config.width, config.height);
     let pilot = Autopilot::new(env.world());
     let mut writer = SequenceWriter::create(

@@ -90,7 +90,7 @@ pub struct SimEnv {
 impl SimEnv {
     pub fn new(config: &SimConfig, settings: &RacingSettings, seed: u64) -> Result<Self, EnvError> {
         settings.timing.validate()?;
-        let track = Arc::new(Track::find(&config.track)?);
+        let track = Arc::new(tracks::find(&config.track)?);
         let world =
             World::new(track.clone(), CarParams::default()).with_start_spread(StartSpread {
                 lateral: config.start_lateral,

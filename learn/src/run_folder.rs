@@ -25,7 +25,7 @@ use std::sync::Arc;
 use env::LoopReport;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
-use tracks::{Autopilot, CarParams, Track, World};
+use tracks::{Autopilot, CarParams, World};
 
 use crate::config::Algorithm;
 use crate::episode::{EpisodeReport, Evaluation, Score};
@@ -244,7 +244,7 @@ impl fmt::Display for LapSummary {
 
 /// The grip-limited lap time of a synthetic track (`rtrl sim --info`); none for a game map.
 pub fn limit_lap_time(track: &str) -> Option<f64> {
-    let track = Arc::new(Track::find(track).ok()?);
+    let track = Arc::new(tracks::find(track).ok()?);
     Some(
         Autopilot::new(&World::new(track, CarParams::default()))
             .profile()

@@ -113,7 +113,7 @@ fn a_recording_without_telemetry_is_refused_by_name() {
     }
     writer.finish().unwrap();
     let settings = RacingSettings::default();
-    let track = std::sync::Arc::new(tracks::Track::find("classic").unwrap());
+    let track = std::sync::Arc::new(tracks::find("classic").unwrap());
     let path = reference_path(&track).unwrap();
     let mut memory = ReplayMemory::new(10, InputShape::floats(83), 3);
     let error = prefill(&mut memory, &out, &settings, &path).unwrap_err();

@@ -11,7 +11,7 @@ use tracks::{Autopilot, CarParams, Track, World};
 
 /// A world 6 s into an autopilot lap of `classic`: mid-track, at speed.
 fn world_at_speed() -> (Arc<Track>, World) {
-    let track = Arc::new(Track::find("classic").expect("built-in track"));
+    let track = Arc::new(tracks::find("classic").expect("built-in track"));
     let mut world = World::new(track.clone(), CarParams::default());
     let pilot = Autopilot::new(&world);
     for _ in 0..120 {

@@ -106,8 +106,9 @@ mod tests {
 
     use super::*;
     use crate::car::CarParams;
+    use crate::catalogue::BUILT_IN;
     use crate::generator::generate;
-    use crate::track::{BUILT_IN, Track};
+    use crate::track::Track;
 
     fn lap(track: Track) -> (LapReport, f64) {
         let mut world = World::new(Arc::new(track), CarParams::default());
@@ -119,7 +120,7 @@ mod tests {
     #[test]
     fn finishes_every_built_in_track_without_touching_a_wall() {
         for (name, _) in BUILT_IN {
-            let (report, limit) = lap(Track::find(name).unwrap());
+            let (report, limit) = lap(crate::catalogue::find(name).unwrap());
             let time = report
                 .finish_time
                 .unwrap_or_else(|| panic!("{name}: did not finish"));

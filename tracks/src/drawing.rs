@@ -178,7 +178,7 @@ mod tests {
 
     #[test]
     fn map_shows_road_and_line() {
-        let track = Track::find("oval").unwrap();
+        let track = crate::catalogue::find("oval").unwrap();
         let raster = Raster::new(&track);
         let line = [[0.0, 0.0], [100.0, 0.0]];
         let (rgba, height) = draw_map(&track, &raster, &line, 300);

@@ -6,6 +6,7 @@
 
 pub mod autopilot;
 pub mod car;
+pub mod catalogue;
 pub mod drawing;
 pub mod game;
 pub mod generator;
@@ -17,5 +18,6 @@ pub mod world;
 
 pub use autopilot::Autopilot;
 pub use car::{CarParams, CarState};
+pub use catalogue::find;
 pub use track::{Track, TrackError, TrackSpec};
 pub use world::{StartSpread, World};

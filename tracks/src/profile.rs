@@ -124,7 +124,7 @@ mod tests {
 
     #[test]
     fn corners_cap_the_speed_at_the_grip_limit() {
-        let track = Track::find("oval").unwrap();
+        let track = crate::catalogue::find("oval").unwrap();
         let car = CarParams::default();
         let profile = SpeedProfile::new(&track, &car);
         // Middle of the first 50 m-radius turn (200 m straight, then a 157 m half circle).
@@ -139,7 +139,7 @@ mod tests {
 
     #[test]
     fn classic_is_a_45_second_track() {
-        let track = Track::find("classic").unwrap();
+        let track = crate::catalogue::find("classic").unwrap();
         let profile = SpeedProfile::new(&track, &CarParams::default());
         assert!(
             (35.0..50.0).contains(&profile.lap_time),

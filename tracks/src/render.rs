@@ -702,7 +702,7 @@ mod tests {
     use super::*;
 
     fn renderer(width: usize, height: usize) -> (Track, Renderer) {
-        let track = Track::find("oval").unwrap();
+        let track = crate::catalogue::find("oval").unwrap();
         let renderer = Renderer::standard(&track, width, height);
         (track, renderer)
     }
@@ -781,7 +781,7 @@ mod tests {
 
     #[test]
     fn raster_distance_matches_the_track() {
-        let track = Track::find("classic").unwrap();
+        let track = crate::catalogue::find("classic").unwrap();
         let raster = Raster::new(&track);
         for k in (0..track.points.len()).step_by(97) {
             let [x, y] = track.points[k];

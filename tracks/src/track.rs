@@ -46,8 +46,8 @@ pub enum TrackError {
         path: String,
         source: toml::de::Error,
     },
-    #[error("unknown track `{0}`; built-in tracks: {list}; or generated-SEED, or a .toml file", list = BUILT_IN.iter().map(|(name, _)| *name).collect::<Vec<_>>().join(", "))]
-    Unknown(String),
+    #[error("unknown track `{name}`; built-in tracks: {known}; or generated-SEED, or a .toml file")]
+    Unknown { name: String, known: String },
     #[error("track `{name}`: {problem}")]
     Invalid { name: String, problem: String },
 }
@@ -88,26 +88,7 @@ fn default_border() -> f64 {
     1.5
 }
 
-/// The built-in tracks, by name.
-pub const BUILT_IN: [(&str, &str); 4] = [
-    ("classic", include_str!("../tracks/classic.toml")),
-    ("oval", include_str!("../tracks/oval.toml")),
-    ("technical", include_str!("../tracks/technical.toml")),
-    ("long", include_str!("../tracks/long.toml")),
-];
-
 impl TrackSpec {
-    pub fn built_in(name: &str) -> Result<Self, TrackError> {
-        let (_, text) = BUILT_IN
-            .iter()
-            .find(|(known, _)| *known == name)
-            .ok_or_else(|| TrackError::Unknown(name.to_owned()))?;
-        toml::from_str(text).map_err(|source| TrackError::Parse {
-            path: format!("built-in {name}"),
-            source,
-        })
-    }
-
     pub fn load(path: &Path) -> Result<Self, TrackError> {
         let text = std::fs::read_to_string(path).map_err(|source| TrackError::Read {
             path: path.display().to_string(),
@@ -117,20 +98,6 @@ impl TrackSpec {
             path: path.display().to_string(),
             source,
         })
-    }
-
-    /// A built-in track by name, `generated-SEED` for the generator's track of that seed, or
-    /// a track file when `name_or_path` ends in `.toml`.
-    pub fn find(name_or_path: &str) -> Result<Self, TrackError> {
-        if name_or_path.ends_with(".toml") {
-            Self::load(Path::new(name_or_path))
-        } else if let Some(seed) = name_or_path.strip_prefix("generated-") {
-            seed.parse()
-                .map(crate::generator::generate)
-                .map_err(|_| TrackError::Unknown(name_or_path.to_owned()))
-        } else {
-            Self::built_in(name_or_path)
-        }
     }
 
     pub fn to_toml(&self) -> String {
@@ -286,11 +253,6 @@ impl Track {
         };
         track.check_no_overlap().map_err(invalid)?;
         Ok(track)
-    }
-
-    /// Builds a built-in track by name, or a track file when `name_or_path` ends in `.toml`.
-    pub fn find(name_or_path: &str) -> Result<Self, TrackError> {
-        Self::build(&TrackSpec::find(name_or_path)?)
     }
 
     /// Arc length between two consecutive samples, metres.
@@ -468,14 +430,6 @@ mod tests {
     }
 
     #[test]
-    fn every_built_in_track_builds() {
-        for (name, _) in BUILT_IN {
-            let track = Track::find(name).unwrap_or_else(|e| panic!("{e}"));
-            assert!(track.race_length > 500.0, "{name}: {}", track.race_length);
-        }
-    }
-
-    #[test]
     fn arcs_are_exact() {
         let track = Track::build(&spec(
             false,
@@ -497,7 +451,7 @@ mod tests {
 
     #[test]
     fn projection_gives_signed_lateral_offset_and_arc_length() {
-        let track = Track::find("oval").unwrap();
+        let track = crate::catalogue::find("oval").unwrap();
         let p = track.project([100.0, 3.0]);
         assert!(
             (p.lateral - 3.0).abs() < 1e-9 && (p.s - 100.0).abs() < 1e-9,
@@ -538,27 +492,5 @@ mod tests {
         }];
         let err = Track::build(&spec(false, tight)).unwrap_err().to_string();
         assert!(err.contains("radius must be at least"), "{err}");
-    }
-
-    #[test]
-    fn generated_tracks_are_found_by_seed() {
-        assert_eq!(
-            TrackSpec::find("generated-3").unwrap(),
-            crate::generator::generate(3)
-        );
-        assert!(TrackSpec::find("generated-x").is_err());
-    }
-
-    #[test]
-    fn unknown_track_lists_the_built_in_ones() {
-        let err = Track::find("monza").unwrap_err().to_string();
-        assert!(err.contains("classic, oval, technical, long"), "{err}");
-    }
-
-    #[test]
-    fn spec_round_trips_through_toml() {
-        let spec = TrackSpec::built_in("classic").unwrap();
-        let back: TrackSpec = toml::from_str(&spec.to_toml()).unwrap();
-        assert_eq!(back, spec);
     }
 }

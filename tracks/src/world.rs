@@ -235,7 +235,7 @@ mod tests {
 
     #[test]
     fn seeded_start_stays_within_the_spread() {
-        let track = Arc::new(Track::find("oval").unwrap());
+        let track = Arc::new(crate::catalogue::find("oval").unwrap());
         let spread = StartSpread {
             lateral: 1.5,
             heading: 0.1,
@@ -252,7 +252,7 @@ mod tests {
 
     #[test]
     fn walls_cost_speed_and_keep_the_car_on_the_road() {
-        let track = Arc::new(Track::find("oval").unwrap());
+        let track = Arc::new(crate::catalogue::find("oval").unwrap());
         let mut world = World::new(track.clone(), CarParams::default());
         // Flat out and steering hard left from the start: into the left wall of the straight.
         for _ in 0..60 {
@@ -282,7 +282,7 @@ mod tests {
 
     #[test]
     fn telemetry_reports_the_finish_and_keeps_it() {
-        let track = Arc::new(Track::find("oval").unwrap());
+        let track = Arc::new(crate::catalogue::find("oval").unwrap());
         let mut world = World::new(track, CarParams::default());
         let pilot = Autopilot::new(&world);
         let lap = pilot.drive_lap(&mut world, 0.05, 120.0);
