@@ -41,7 +41,6 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
         ("dcac", Algorithm::Dcac, delayed, updates),
         ("sac-cnn", Algorithm::Sac, images, cnn_updates),
     ] {
-        let updates = updates;
         tch::manual_seed(config.seed as i64);
         let learner_config = LearnerConfig {
             algorithm,

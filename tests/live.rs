@@ -300,6 +300,7 @@ fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
 }
 
 /// DCAC, with the delays measured by the high-rate mode's capture at 20 Hz.
+#[cfg(feature = "torch")]
 const LIVE_TRAINING: &str = "seed = 2
 [learner]
 algorithm = \"dcac\"

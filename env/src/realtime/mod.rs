@@ -3,9 +3,9 @@
 //! or, in high-rate mode, captured in a loop of its own, each observation stamped with its
 //! capture time and its delay ω measured.
 //!
-//! - [`config`]: `[real_time]`;
-//! - [`timing`]: sleeps, statistics, [`Benchmarks`] and [`LoopReport`];
-//! - [`capture`]: the capture thread and the loop's state about it;
+//! - `config.rs`, `[real_time]`;
+//! - `timing.rs`, sleeps, statistics, [`Benchmarks`] and [`LoopReport`];
+//! - `capture.rs`, the capture thread and the loop's state about it;
 //! - here: the interface a live world implements and [`RealTimeEnv`], whose `step` reads
 //!   like rtgym's: wait for the step's end, take its observation, start the next step.
 
