@@ -74,7 +74,7 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
         args.hz.iter().all(|&hz| hz > 0.0 && hz <= 10_000.0) && args.steps >= 2,
         "--hz takes rates from 0 to 10000 and --steps at least 2"
     );
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
     if args.env {
         bench_sim_env(config, &args)?;
     }
@@ -82,7 +82,7 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
         #[cfg(feature = "torch")]
         crate::bench_learn::run(config, args.updates, args.json)?;
         #[cfg(not(feature = "torch"))]
-        return Err(crate::needs_libtorch("bench --learn"));
+        return Err(crate::no_torch::needs_libtorch("bench --learn"));
     }
     if args.remote {
         crate::bench_remote::run(config, args.json)?;

@@ -46,7 +46,7 @@ fn parse_layout(text: &str) -> Result<Layout, String> {
 }
 
 pub fn run(args: KeysArgs, configured: &KeyboardConfig) -> anyhow::Result<()> {
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
     let config = KeyboardConfig {
         layout: args.layout,
         respawn: if args.backspace {

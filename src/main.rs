@@ -6,6 +6,8 @@ mod bench_learn;
 mod bench_remote;
 mod config;
 mod keys;
+#[cfg(not(feature = "torch"))]
+mod no_torch;
 mod observe;
 mod plot;
 #[cfg(feature = "torch")]
@@ -14,6 +16,7 @@ mod record;
 mod remote;
 mod run;
 mod sim;
+mod stop;
 #[cfg(feature = "torch")]
 mod train;
 #[cfg(feature = "torch")]
@@ -22,10 +25,7 @@ mod train_live;
 mod trainer;
 
 use std::path::PathBuf;
-use std::sync::OnceLock;
-use std::sync::atomic::{AtomicBool, Ordering};
 
-use anyhow::Context;
 use clap::{Parser, Subcommand};
 use config::Config;
 use learn::device::DeviceChoice;
@@ -88,45 +88,10 @@ enum Command {
     Worker(remote::WorkerArgs),
 }
 
+#[cfg(not(feature = "torch"))]
+use no_torch::{NoTorchArgs as TrainArgs, NoTorchArgs as TrainerArgs, needs_libtorch};
 #[cfg(feature = "torch")]
 use {train::TrainArgs, trainer::TrainerArgs};
-
-/// Without libtorch, the commands that learn take any arguments and say what to use instead.
-#[cfg(not(feature = "torch"))]
-#[derive(clap::Args, Debug)]
-struct NoTorchArgs {
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    _ignored: Vec<String>,
-}
-#[cfg(not(feature = "torch"))]
-use {NoTorchArgs as TrainArgs, NoTorchArgs as TrainerArgs};
-
-/// What the libtorch-free build says for `command`.
-#[cfg(not(feature = "torch"))]
-fn needs_libtorch(command: &str) -> anyhow::Error {
-    anyhow::anyhow!(
-        "`rtrl {command}` learns, and this rtrl was built without libtorch (the play side): \
-         train with an rtrl built with the default features (`./x build`), or train remotely \
-         with `rtrl trainer` on such a machine and `rtrl worker` here"
-    )
-}
-
-/// The one stop flag of every command that runs until stopped: raised by Ctrl-C and
-/// SIGTERM (the handler is installed by the first call), so that the command ends its loop,
-/// releases keys and saves what it must. Commands that never call it keep the default
-/// signal behaviour.
-pub fn stop_flag() -> anyhow::Result<&'static AtomicBool> {
-    static STOP: AtomicBool = AtomicBool::new(false);
-    static HANDLER: OnceLock<Result<(), String>> = OnceLock::new();
-    HANDLER
-        .get_or_init(|| {
-            ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed)).map_err(|e| e.to_string())
-        })
-        .clone()
-        .map_err(anyhow::Error::msg)
-        .context("installing the Ctrl-C / SIGTERM handler")?;
-    Ok(&STOP)
-}
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()

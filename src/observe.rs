@@ -271,7 +271,7 @@ fn check_live(args: &CheckArgs, config: &Config) -> anyhow::Result<()> {
     if let Err(e) = telemetry.wait_newer(0, Duration::from_secs(2)) {
         tracing::warn!("{e}; carrying on without speed");
     }
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
     let (mut capture_us, mut observe_us) = (Vec::new(), Vec::new());
     let mut index = 0;
     while !stop.load(Ordering::Relaxed) && args.frames.is_none_or(|n| index < n) {
@@ -412,7 +412,7 @@ pub fn capture(args: CaptureArgs) -> anyhow::Result<()> {
         }
         None => None,
     };
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
     let period = Duration::from_secs_f64(1.0 / args.fps);
     let started = Instant::now();
     let mut next = started;

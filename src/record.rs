@@ -126,7 +126,7 @@ fn autopilot_lap(track: &str) -> anyhow::Result<Vec<[f64; 3]>> {
 fn feed_lap(args: &RecordArgs) -> anyhow::Result<Vec<[f64; 3]>> {
     let client = TelemetryClient::connect(&args.telemetry)?;
     let silence = Duration::from_secs_f64(args.silence);
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
     let bar = ProgressBar::new_spinner()
         .with_style(ProgressStyle::with_template("{spinner} {msg}").expect("a valid template"));
     bar.set_message(format!("waiting for telemetry on {}", args.telemetry));

@@ -94,7 +94,7 @@ pub fn serve(args: ServeArgs, config: &Config) -> anyhow::Result<()> {
     let listen = args.listen.unwrap_or_else(|| remote.listen.clone());
     let credentials = Credentials::load(&remote, args.connection.insecure, true)?;
     let runtime = tokio::runtime::Runtime::new().context("starting the relay's runtime")?;
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(&listen)
             .await
@@ -200,7 +200,7 @@ pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {
         episodes: args.episodes,
         verify_samples: args.verify_samples || cfg!(debug_assertions),
     };
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
     println!(
         "rtrl worker {name}: {} env, samples to the relay at {}",
         if args.live { "live" } else { "synthetic" },

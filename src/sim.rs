@@ -99,7 +99,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<()> {
         args.fps > 0.0 && args.time_scale > 0.0,
         "--fps and --time-scale must be positive"
     );
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
     let name = track.name.clone();
     let report = game::run(track, &options, stop, |address| {
         println!("rtrl sim: track {name}, telemetry on {address}");

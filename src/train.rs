@@ -136,7 +136,7 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
         dir.display()
     );
 
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
     let mut log = RunLog::open(&dir)?;
     let mut progress = Progress::new(config.train.steps as u64, &log);
     progress.set_position(trainer.counters().env_steps);

@@ -6,27 +6,17 @@ use std::path::Path;
 use std::sync::atomic::Ordering;
 
 use anyhow::Context;
-use env::{Env, LiveRacing, LoopReport, ObserveReport, RealTimeEnv};
+use env::{Env, LiveRacing, RealTimeEnv};
 use learn::Counters;
-use learn::run_folder::{LIVE_FILE, POLICY_FILE, write_json};
+use learn::run_folder::{LIVE_FILE, LiveRun, POLICY_FILE, write_json};
 use remote::trainer::TrainerSettings;
 use remote::{
-    Credentials, RelayHandle, RemoteTrainer, Transport, WorkerEvent, WorkerReport, WorkerSettings,
-    new_token, worker,
+    Credentials, RelayHandle, RemoteTrainer, Transport, WorkerEvent, WorkerSettings, new_token,
+    worker,
 };
-use serde::Serialize;
 
 use crate::config::Config;
 use crate::trainer::{run_trainer, start_learning};
-
-/// The run's `live.json`: how the loop kept time and what the worker drove.
-#[derive(Serialize)]
-struct LiveRun<'a> {
-    live_loop: &'a LoopReport,
-    worker: &'a WorkerReport,
-    #[serde(flatten)]
-    observe: ObserveReport,
-}
 
 pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()> {
     let racing = config.racing();
@@ -41,7 +31,7 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
     };
     let relay = RelayHandle::start("127.0.0.1:0", &credentials, &config.remote)?;
     let address = relay.address.to_string();
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
 
     let device = config.device.resolve().context("choosing the device")?;
     println!(
@@ -105,7 +95,7 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
 
     let live_loop = env.benchmarks().report();
     let live = LiveRun {
-        live_loop: &live_loop,
+        live_loop: live_loop.clone(),
         worker: &report,
         observe: env.interface().timings().report(),
     };

@@ -80,7 +80,7 @@ pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
         seed: config.seed,
     };
     let mut trainer = RemoteTrainer::new(learning, settings);
-    let stop = crate::stop_flag()?;
+    let stop = crate::stop::stop_flag()?;
     run_trainer(&mut trainer, stop, &dir)?;
     let counters = trainer.learning().counters();
     println!(

@@ -22,7 +22,7 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use env::LoopReport;
+use env::{LoopReport, ObserveReport};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use tracks::{Autopilot, CarParams, World};
@@ -157,6 +157,16 @@ pub enum TrainEvent<'a> {
     Checkpoint(&'a Path),
     /// A better evaluation: its actor is now the run's policy file.
     BestPolicy(&'a Score),
+}
+
+/// A live run's `live.json`: how the loop kept time, how long observing took, and what the
+/// worker drove (its report, `W`).
+#[derive(Debug, Serialize)]
+pub struct LiveRun<W: Serialize> {
+    pub live_loop: LoopReport,
+    pub worker: W,
+    #[serde(flatten)]
+    pub observe: ObserveReport,
 }
 
 /// The fastest evaluation lap of a run (`best_lap.json`): its time and the car's
