@@ -9,21 +9,17 @@ use std::path::{Path, PathBuf};
 
 use safetensors::tensor::{Dtype, SafeTensors, View};
 
+use policy::TensorFileError;
+
 use crate::run_folder::{RunFolderError, write_atomically};
 use tch::{Device, Kind, Tensor};
 
-/// What can go wrong with a checkpoint or policy file.
+/// What can go wrong with a checkpoint or policy file: reading it (the tensor-file errors
+/// `policy` reads policies with) or writing it.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{path} is not a readable rtrl tensor file ({reason}); it may be truncated or corrupt")]
-    Corrupt { path: PathBuf, reason: String },
-    #[error("{path} does not fit this run: {reason}")]
-    Mismatch { path: PathBuf, reason: String },
+    #[error(transparent)]
+    File(#[from] TensorFileError),
     #[error(transparent)]
     Write(#[from] RunFolderError),
 }
@@ -102,7 +98,7 @@ pub fn write(
         bytes.iter().map(|(name, bytes)| (name.as_str(), bytes)),
         &Some(metadata),
     )
-    .map_err(|error| CheckpointError::Corrupt {
+    .map_err(|error| TensorFileError::Corrupt {
         path: path.into(),
         reason: format!("cannot encode: {error}"),
     })?;
@@ -119,11 +115,11 @@ pub struct TensorFile {
 
 impl TensorFile {
     pub fn read(path: &Path) -> Result<Self, CheckpointError> {
-        let contents = fs::read(path).map_err(|source| CheckpointError::Io {
+        let contents = fs::read(path).map_err(|source| TensorFileError::Io {
             path: path.into(),
             source,
         })?;
-        let corrupt = |reason: String| CheckpointError::Corrupt {
+        let corrupt = |reason: String| TensorFileError::Corrupt {
             path: path.into(),
             reason,
         };
@@ -155,10 +151,11 @@ impl TensorFile {
     }
 
     pub fn mismatch(&self, reason: String) -> CheckpointError {
-        CheckpointError::Mismatch {
+        TensorFileError::Mismatch {
             path: self.path.clone(),
             reason,
         }
+        .into()
     }
 }
 

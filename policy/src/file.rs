@@ -9,9 +9,9 @@ use safetensors::tensor::{Dtype, SafeTensors};
 use crate::actor::{Policy, Weights};
 use crate::shape::{POLICY_KEY, PolicyShape};
 
-/// What can go wrong with a policy file.
+/// What can go wrong reading an rtrl tensor file (a policy, or a checkpoint in `learn`).
 #[derive(Debug, thiserror::Error)]
-pub enum PolicyError {
+pub enum TensorFileError {
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,
@@ -32,16 +32,16 @@ pub struct PolicyFile {
 }
 
 impl PolicyFile {
-    pub fn read(path: &Path) -> Result<Self, PolicyError> {
-        let contents = std::fs::read(path).map_err(|source| PolicyError::Io {
+    pub fn read(path: &Path) -> Result<Self, TensorFileError> {
+        let contents = std::fs::read(path).map_err(|source| TensorFileError::Io {
             path: path.into(),
             source,
         })?;
-        let corrupt = |reason: String| PolicyError::Corrupt {
+        let corrupt = |reason: String| TensorFileError::Corrupt {
             path: path.into(),
             reason,
         };
-        let mismatch = |reason: String| PolicyError::Mismatch {
+        let mismatch = |reason: String| TensorFileError::Mismatch {
             path: path.into(),
             reason,
         };
@@ -79,11 +79,11 @@ impl PolicyFile {
     }
 
     /// A metadata entry, or a clear error naming it.
-    pub fn metadata(&self, key: &str) -> Result<&str, PolicyError> {
+    pub fn metadata(&self, key: &str) -> Result<&str, TensorFileError> {
         self.metadata
             .get(key)
             .map(String::as_str)
-            .ok_or_else(|| PolicyError::Mismatch {
+            .ok_or_else(|| TensorFileError::Mismatch {
                 path: self.path.clone(),
                 reason: format!("no `{key}` entry: not written by rtrl"),
             })

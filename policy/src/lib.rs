@@ -8,7 +8,7 @@
 //! actor's actions to within 1e-5.
 //!
 //! ```no_run
-//! # fn main() -> Result<(), policy::PolicyError> {
+//! # fn main() -> Result<(), policy::TensorFileError> {
 //! let file = policy::PolicyFile::read("runs/sac-classic-seed0/policy.safetensors".as_ref())?;
 //! let observation = env::Observation {
 //!     floats: vec![0.0; file.policy.shape().observation_dim],
@@ -24,7 +24,7 @@ mod layers;
 mod shape;
 
 pub use actor::{Policy, Weights, untrained_weights};
-pub use file::{PolicyError, PolicyFile};
+pub use file::{PolicyFile, TensorFileError};
 pub use shape::{
     CNN_STRIDE, CnnShape, InputShape, LOG_STD_MAX, LOG_STD_MIN, POLICY_KEY, PolicyShape, ShapeError,
 };
