@@ -3,12 +3,11 @@
 //! their buffers that were chosen from x₀ on are resampled with the current policy (giving
 //! x*ᵢ), which is only sound while those actions cannot have influenced what xᵢ shows.
 
-use crate::BuildError;
 use crate::config::ConfigError;
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
-use super::learner::{Learner, NetworkState, Networks, UpdateReport};
+use super::learner::{BuildError, Learner, NetworkState, Networks, UpdateReport};
 use super::memory::{ReplayMemory, Windows};
 use super::model::{ObservationBatch, VCritic};
 use crate::config::{Algorithm, LearnerConfig};

@@ -15,6 +15,15 @@ use crate::checkpoint::StateError;
 use crate::config::{Architecture, LearnerConfig};
 use env::Observation;
 
+/// Why a learner cannot be built.
+#[derive(Debug, thiserror::Error)]
+pub enum BuildError {
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
 /// What one update did.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct UpdateReport {

@@ -23,6 +23,8 @@ pub use run_folder::{LapSummary, RunFolderError, RunLog, TrainEvent, UpdateStats
 #[cfg(feature = "torch")]
 pub mod adam;
 #[cfg(feature = "torch")]
+mod algorithms;
+#[cfg(feature = "torch")]
 pub mod checkpoint;
 #[cfg(feature = "torch")]
 pub mod dcac;
@@ -49,54 +51,13 @@ pub use torch::*;
 /// The libtorch side's curated names.
 #[cfg(feature = "torch")]
 mod torch {
+    pub use crate::algorithms::build_learner;
     pub use crate::checkpoint::{CheckpointError, StateError, TensorFile};
     pub use crate::dcac::Dcac;
-    pub use crate::learner::{Learner, UpdateReport};
+    pub use crate::learner::{BuildError, Learner, UpdateReport};
     pub use crate::learning::{Counters, Learning, TrainError, UpdateReports};
     pub use crate::memory::{Batch, ReplayMemory, Transition, Windows};
     pub use crate::model::ObservationBatch;
     pub use crate::sac::Sac;
     pub use crate::trainer::Trainer;
-
-    use env::ObservationSpace;
-    use policy::InputShape;
-
-    use crate::config::{Algorithm, ConfigError, LearnerConfig};
-
-    /// Why a learner cannot be built.
-    #[derive(Debug, thiserror::Error)]
-    pub enum BuildError {
-        #[error(transparent)]
-        Config(#[from] ConfigError),
-        #[error("libtorch: {0}")]
-        Torch(#[from] tch::TchError),
-    }
-
-    /// The learner `config.algorithm` names, for observations of `space`.
-    pub fn build_learner(
-        space: &ObservationSpace,
-        action_dim: usize,
-        config: LearnerConfig,
-        device: tch::Device,
-    ) -> Result<Box<dyn Learner>, BuildError> {
-        if let Some(images) = space.images
-            && config.cnn.output_side(images.side).is_none()
-        {
-            return Err(BuildError::Config(ConfigError(format!(
-                "[learner.cnn] kernels {:?} (stride 2) do not fit images of {} pixels",
-                config.cnn.kernels, images.side
-            ))));
-        }
-        Ok(match config.algorithm {
-            Algorithm::Sac => Box::new(Sac::new(
-                InputShape::from(space),
-                action_dim,
-                config,
-                device,
-            )?),
-            Algorithm::Rtac | Algorithm::Dcac => {
-                Box::new(Dcac::new(space, action_dim, config, device)?)
-            }
-        })
-    }
 }
