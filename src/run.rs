@@ -34,8 +34,8 @@ pub struct RunArgs {
     json: bool,
 }
 
-/// Drives a saved policy: the observation settings are the policy's own training config; the
-/// device, `[live]` and `[keyboard]` are this machine's (`--config`, flags).
+/// Drives a saved policy: the observation settings are the policy's own training config;
+/// `[live]` and `[keyboard]` are this machine's (`--config`, flags). Acting runs on the CPU.
 pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
     let path = if args.policy.is_dir() {
         args.policy.join(POLICY_FILE)
