@@ -25,7 +25,7 @@ fn read_frame(stream: &mut TcpStream) -> Telemetry {
     stream
         .read_exact(&mut bytes)
         .expect("a whole 44-byte frame");
-    Telemetry::from_le_bytes(&bytes)
+    Telemetry::from_plain_bytes(&bytes)
 }
 
 #[test]

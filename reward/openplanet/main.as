@@ -1,11 +1,17 @@
 // rtrl telemetry: serves the car's state to rtrl on 127.0.0.1:9000, one frame per game frame.
 //
 // Plain frame (what every client gets by default; the protocol of the reference system):
-//   11 little-endian float32, no header: speed (km/h), distance driven (m), position x, y, z
-//   (m, y up), input steer (-1..1), input gas (0..1), input brake (0/1), finished (0/1),
-//   gear, rpm.
+//   11 little-endian float32, no header: speed (m/s, the game's Speed as it is), distance
+//   driven (m), position x, y, z (m, y up), input steer (-1..1), input gas (0..1), input
+//   brake (0/1), finished (0/1), gear, rpm.
 // Extended frame (sent instead once the client writes "RTRL" + uint32 1 after connecting):
-//   "RTRL", uint32 version 1, the 11 floats, uint32 game time in milliseconds: 56 bytes.
+//   "RTRL", uint32 version 1, the 11 floats with the speed in km/h, uint32 game time in
+//   milliseconds: 56 bytes.
+//
+// API uses checked against working TrackMania 2020 plugins: tmrl's "TMRL grab data"
+// (CSmScriptPlayer fields, the finish test through GameTerminals[0].UISequence_Current,
+// Net::Socket Listen/CanRead/Accept/Write(MemoryBuffer)), Openplanet's NetworkTest example
+// (Available, ReadRaw) and the info.toml of public plugins (meta keys, script.timeout).
 
 const string HOST = "127.0.0.1";
 const uint16 PORT = 9000;
@@ -63,7 +69,7 @@ void ServeClient(Net::Socket@ client)
                 frame.Write(uint8(0x52)); frame.Write(uint8(0x4C));
                 frame.Write(uint32(EXTENDED_VERSION));
             }
-            frame.Write(float(player.Speed * 3.6f));
+            frame.Write(float(extended ? player.Speed * 3.6f : player.Speed));
             frame.Write(float(player.Distance));
             frame.Write(float(player.Position.x));
             frame.Write(float(player.Position.y));
@@ -77,7 +83,7 @@ void ServeClient(Net::Socket@ client)
             if (extended) {
                 frame.Write(uint32(Time::Now));
             }
-            frame.Seek(0);
+            frame.Seek(0, 0);
             if (!client.Write(frame)) {
                 print("rtrl: client left");
                 return;

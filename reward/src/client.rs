@@ -216,7 +216,7 @@ fn read_frames(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool, sequen
                 (telemetry, Some(time))
             } else {
                 (
-                    Telemetry::from_le_bytes(newest.try_into().expect("one frame")),
+                    Telemetry::from_plain_bytes(newest.try_into().expect("one frame")),
                     None,
                 )
             };
@@ -247,7 +247,7 @@ mod tests {
             speed: 2.0 * x,
             ..Telemetry::default()
         }
-        .to_le_bytes()
+        .to_plain_bytes()
     }
 
     #[test]
@@ -266,7 +266,8 @@ mod tests {
         }
         let received = client.wait_newer(2, Duration::from_secs(5)).unwrap();
         assert_eq!(received.sequence, 3);
-        assert_eq!((received.telemetry.x, received.telemetry.speed), (3.0, 6.0));
+        assert_eq!(received.telemetry.x, 3.0);
+        assert!((received.telemetry.speed - 6.0).abs() < 1e-5);
         assert!(received.age() < Duration::from_secs(5));
     }
 
@@ -301,7 +302,7 @@ mod tests {
         let mut request = [0; 8];
         server.read_exact(&mut request).unwrap();
         assert_eq!(request, EXTENDED_REQUEST);
-        let telemetry = Telemetry::from_le_bytes(&frame(4.0));
+        let telemetry = Telemetry::from_plain_bytes(&frame(4.0));
         let bytes = [
             telemetry.to_extended_bytes(1000),
             telemetry.to_extended_bytes(1016),

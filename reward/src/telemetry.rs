@@ -1,8 +1,16 @@
-//! The OpenPlanet telemetry frame: 11 little-endian f32 per game frame, no header
-//!.
+//! The OpenPlanet telemetry frame: 11 little-endian f32 per game frame, no header.
+//!
+//! Two plugins speak it, in two speed units. The reference system's plugin sends the game's
+//! `Speed` as it is, in m/s, in the plain frame; rtrl's plugin sends km/h, in its extended
+//! frame (it sends plain frames only to clients that do not ask for extended ones, and then
+//! in m/s too). [`Telemetry`] is always in km/h: the plain frame's speed is converted on the
+//! way in and out, so the policy sees the same speed from either plugin.
 
 /// Bytes in one frame of the plain protocol.
 pub const FRAME_BYTES: usize = 44;
+
+/// km/h per m/s: the plain frame's speed unit against [`Telemetry::speed`]'s.
+const KMH_PER_MS: f32 = 3.6;
 
 /// rtrl's extended frame: `RTRL`, a little-endian u32 version (1), the 11 floats, and the
 /// game time in milliseconds as a little-endian u32: 56 bytes. A plugin sends it instead of
@@ -17,7 +25,7 @@ pub const EXTENDED_REQUEST: [u8; 8] = [b'R', b'T', b'R', b'L', 1, 0, 0, 0];
 
 /// One game frame of telemetry, in the order the plugin writes it.
 ///
-/// Units follow the game: speed in km/h, distance driven and position in metres with `y` up
+/// Units: speed in km/h (whichever frame it came in), distance driven and position in metres with `y` up
 /// (so the ground plane is `x`, `z`), steer in [-1, 1], gas in [0, 1], brake and finished 0 or 1,
 /// gear 0 (reverse/neutral) to 5, rpm.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -36,7 +44,26 @@ pub struct Telemetry {
 }
 
 impl Telemetry {
-    pub fn to_le_bytes(&self) -> [u8; FRAME_BYTES] {
+    /// The plain frame, as the reference plugin sends it: speed in m/s.
+    pub fn to_plain_bytes(&self) -> [u8; FRAME_BYTES] {
+        Self {
+            speed: self.speed / KMH_PER_MS,
+            ..*self
+        }
+        .to_floats_bytes()
+    }
+
+    /// Telemetry of a plain frame, whose speed is in m/s.
+    pub fn from_plain_bytes(bytes: &[u8; FRAME_BYTES]) -> Self {
+        let frame = Self::from_floats_bytes(bytes);
+        Self {
+            speed: frame.speed * KMH_PER_MS,
+            ..frame
+        }
+    }
+
+    /// The 11 floats as they are, speed in km/h (the body of an extended frame).
+    fn to_floats_bytes(&self) -> [u8; FRAME_BYTES] {
         let mut bytes = [0; FRAME_BYTES];
         for (chunk, value) in bytes.chunks_exact_mut(4).zip(self.to_array()) {
             chunk.copy_from_slice(&value.to_le_bytes());
@@ -44,7 +71,7 @@ impl Telemetry {
         bytes
     }
 
-    pub fn from_le_bytes(bytes: &[u8; FRAME_BYTES]) -> Self {
+    fn from_floats_bytes(bytes: &[u8; FRAME_BYTES]) -> Self {
         let mut values = [0.0; 11];
         for (value, chunk) in values.iter_mut().zip(bytes.chunks_exact(4)) {
             *value = f32::from_le_bytes(chunk.try_into().expect("4-byte chunk"));
@@ -52,12 +79,12 @@ impl Telemetry {
         Self::from_array(values)
     }
 
-    /// The extended frame of this telemetry at `game_time_ms`.
+    /// The extended frame of this telemetry at `game_time_ms`: speed in km/h.
     pub fn to_extended_bytes(&self, game_time_ms: u32) -> [u8; EXTENDED_BYTES] {
         let mut bytes = [0; EXTENDED_BYTES];
         bytes[..4].copy_from_slice(&EXTENDED_MAGIC);
         bytes[4..8].copy_from_slice(&EXTENDED_VERSION.to_le_bytes());
-        bytes[8..52].copy_from_slice(&self.to_le_bytes());
+        bytes[8..52].copy_from_slice(&self.to_floats_bytes());
         bytes[52..].copy_from_slice(&game_time_ms.to_le_bytes());
         bytes
     }
@@ -69,9 +96,9 @@ impl Telemetry {
         if bytes[..4] != EXTENDED_MAGIC || version != EXTENDED_VERSION {
             return None;
         }
-        let plain: &[u8; FRAME_BYTES] = bytes[8..52].try_into().expect("44 bytes");
+        let floats: &[u8; FRAME_BYTES] = bytes[8..52].try_into().expect("44 bytes");
         let game_time = u32::from_le_bytes(bytes[52..].try_into().expect("4 bytes"));
-        Some((Self::from_le_bytes(plain), game_time))
+        Some((Self::from_floats_bytes(floats), game_time))
     }
 
     pub fn to_array(&self) -> [f32; 11] {
@@ -135,12 +162,14 @@ mod tests {
 
     #[test]
     fn frame_round_trips_in_plugin_order() {
-        let frame = Telemetry::from_array(std::array::from_fn(|i| i as f32 * 1.5 - 2.0));
-        let bytes = frame.to_le_bytes();
-        assert_eq!(&bytes[0..4], &(-2.0f32).to_le_bytes());
-        assert_eq!(&bytes[40..44], &13.0f32.to_le_bytes());
-        assert_eq!(Telemetry::from_le_bytes(&bytes), frame);
+        let frame = Telemetry::from_array(std::array::from_fn(|i| i as f32 * 1.5 + 3.6));
+        let bytes = frame.to_plain_bytes();
+        assert_eq!(&bytes[0..4], &1.0f32.to_le_bytes(), "3.6 km/h is 1 m/s");
+        assert_eq!(&bytes[4..8], &frame.distance.to_le_bytes());
+        assert_eq!(&bytes[40..44], &frame.rpm.to_le_bytes());
+        assert_eq!(Telemetry::from_plain_bytes(&bytes), frame);
         let extended = frame.to_extended_bytes(123_456);
+        assert_eq!(&extended[8..12], &3.6f32.to_le_bytes(), "km/h as it is");
         assert_eq!(
             Telemetry::from_extended_bytes(&extended),
             Some((frame, 123_456))
@@ -148,5 +177,22 @@ mod tests {
         let mut shifted = extended;
         shifted[0] = b'X';
         assert_eq!(Telemetry::from_extended_bytes(&shifted), None);
+    }
+
+    /// What the reference plugin sends (`api.Speed`, m/s) and what rtrl's sends (`Speed × 3.6`)
+    /// give the same speed.
+    #[test]
+    fn both_plugins_give_the_speed_in_km_h() {
+        let metres_per_second = 25.0f32;
+        let mut reference = [0u8; FRAME_BYTES];
+        reference[..4].copy_from_slice(&metres_per_second.to_le_bytes());
+        let mut rtrl = [0u8; EXTENDED_BYTES];
+        rtrl[..4].copy_from_slice(&EXTENDED_MAGIC);
+        rtrl[4..8].copy_from_slice(&EXTENDED_VERSION.to_le_bytes());
+        rtrl[8..12].copy_from_slice(&(metres_per_second * 3.6).to_le_bytes());
+        let from_reference = Telemetry::from_plain_bytes(&reference).speed;
+        let (from_rtrl, _) = Telemetry::from_extended_bytes(&rtrl).unwrap();
+        assert_eq!(from_reference, 90.0);
+        assert_eq!(from_rtrl.speed, 90.0);
     }
 }

@@ -145,7 +145,7 @@ fn serve(mut stream: TcpStream, peer: SocketAddr, latest: &Latest, stop: &Atomic
         let written = if extended {
             stream.write_all(&frame.0.to_extended_bytes(frame.1))
         } else {
-            stream.write_all(&frame.0.to_le_bytes())
+            stream.write_all(&frame.0.to_plain_bytes())
         };
         if let Err(e) = written {
             tracing::info!(%peer, "telemetry client left: {e}");
@@ -162,7 +162,7 @@ mod tests {
     fn read_frame(stream: &mut TcpStream) -> Telemetry {
         let mut bytes = [0; FRAME_BYTES];
         stream.read_exact(&mut bytes).expect("a whole frame");
-        Telemetry::from_le_bytes(&bytes)
+        Telemetry::from_plain_bytes(&bytes)
     }
 
     #[test]

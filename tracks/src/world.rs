@@ -218,7 +218,7 @@ mod tests {
             world.advance(pilot.act(&world), 0.05);
             renderer.render(world.pose(), &mut frame);
             frames.extend_from_slice(&frame);
-            telemetry.extend_from_slice(&world.telemetry().to_le_bytes());
+            telemetry.extend_from_slice(&world.telemetry().to_plain_bytes());
         }
         (frames, telemetry)
     }
