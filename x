@@ -16,7 +16,11 @@ VENV=$CACHE_DIR/venv-torch-$TORCH_VERSION
 # bindgen need to build, plus Xvfb and an EWMH window manager for the live tests.
 APT_PACKAGES=(pkg-config libclang-dev libxcb1-dev libxcb-shm0-dev libxcb-randr0-dev
   libgbm-dev libpipewire-0.3-dev libwayland-dev libegl-dev libxkbcommon-dev
-  xvfb xauth openbox x11-utils xdotool fonts-dejavu-core)
+  xvfb xauth openbox x11-utils xdotool fonts-dejavu-core
+  gcc-mingw-w64-x86-64 wine64)
+# The Windows program: cross-compiled for this target (MinGW links it; ring's C too) and
+# tested under Wine.
+WINDOWS_TARGET=x86_64-pc-windows-gnu
 
 say() { printf '\033[1m./x:\033[0m %s\n' "$*" >&2; }
 
@@ -71,9 +75,16 @@ TOML
   say "wrote .cargo/config.toml (LIBTORCH=$torch)"
 }
 
+setup_windows_target() {
+  rustup target list --installed 2>/dev/null | grep -qx "$WINDOWS_TARGET" && return
+  say "adding the Rust target $WINDOWS_TARGET (the Windows program)"
+  rustup target add "$WINDOWS_TARGET"
+}
+
 setup() {
   command -v cargo >/dev/null || { say "cargo not found: install Rust with rustup first"; exit 1; }
   setup_apt
+  setup_windows_target
   setup_torch
   setup_cargo_config
 }
@@ -112,6 +123,55 @@ test_play_build() {
     cargo test -p rtrl -p policy -p remote --no-default-features "$@"
 }
 
+# The Windows program, rtrl.exe: the libtorch-free build for $WINDOWS_TARGET. "$@": cargo flags
+# (--release).
+build_windows() {
+  cargo build --target "$WINDOWS_TARGET" --no-default-features --bin rtrl "$@"
+}
+
+# Wine 8 (Debian 12) keeps its loader outside PATH.
+wine_loader() {
+  local wine
+  for wine in wine64 /usr/lib/wine/wine64 wine; do
+    command -v "$wine" && return
+  done
+  say "Wine not found: install it (apt-get install wine64)"; exit 1
+}
+
+# The Windows program under Wine (tests/wine.rs): Wine 8 lacks bcryptprimitives.dll, which
+# Rust's standard library imports, so a small one built from tests/wine/bcryptprimitives.c goes
+# beside the exe. The Wine prefix lives in target/ and its wineserver is stopped at the end.
+test_windows() {
+  say "the Windows program under Wine (cargo test --test wine -- --ignored)"
+  build_windows
+  local dir=target/$WINDOWS_TARGET/debug
+  x86_64-w64-mingw32-gcc -O2 -shared -o "$dir/bcryptprimitives.dll" \
+    tests/wine/bcryptprimitives.c -ladvapi32
+  export RTRL_WINE RTRL_WINDOWS_EXE="$PWD/$dir/rtrl.exe"
+  RTRL_WINE=$(wine_loader)
+  export WINEPREFIX="$PWD/target/wine-prefix" WINEDEBUG=-all
+  "$RTRL_WINE" wineboot --init >/dev/null 2>&1
+  local status=0
+  cargo test --test wine "$@" -- --ignored --test-threads 1 || status=$?
+  "$(dirname "$(command -v "$RTRL_WINE")")/wineserver" -k 2>/dev/null || true
+  return $status
+}
+
+# dist/rtrl-windows-x86_64.zip: rtrl.exe (release, stripped), the OpenPlanet plugin folder and
+# the Windows quick start. Nothing else is needed on the gaming PC.
+dist_windows() {
+  build_windows --release
+  local name=rtrl-windows-x86_64 stage=target/dist
+  rm -rf "$stage/$name" && mkdir -p "$stage/$name/OpenplanetPlugin/rtrl" dist
+  x86_64-w64-mingw32-strip -o "$stage/$name/rtrl.exe" "target/$WINDOWS_TARGET/release/rtrl.exe"
+  cp reward/openplanet/info.toml reward/openplanet/main.as "$stage/$name/OpenplanetPlugin/rtrl/"
+  cp docs/windows-quickstart.txt "$stage/$name/QUICKSTART.txt"
+  cp LICENSE-MIT LICENSE-APACHE "$stage/$name/"
+  rm -f "dist/$name.zip"
+  (cd "$stage" && python3 -m zipfile -c "$OLDPWD/dist/$name.zip" "$name")
+  say "wrote dist/$name.zip ($(du -h "dist/$name.zip" | cut -f1))"
+}
+
 case "${1:-help}" in
   setup) setup ;;
   build) setup; cargo build --release --bin rtrl ;;
@@ -123,7 +183,13 @@ case "${1:-help}" in
   test)
     shift; setup; ensure_display
     cargo test --workspace "$@"
-    test_play_build "$@" ;;
+    test_play_build "$@"
+    test_windows ;;
+  test-windows) shift; setup; ensure_display; test_windows "$@" ;;
+  build-windows) build_windows --release ;;
+  dist)
+    [ "${2:-}" = windows ] || { say "usage: ./x dist windows"; exit 2; }
+    dist_windows ;;
   help | -h | --help)
     cat <<HELP
 ./x setup      install what rtrl needs (apt packages when root, torch venv, cargo config)
@@ -131,7 +197,11 @@ case "${1:-help}" in
 ./x build-play build target/release/rtrl without libtorch (the play side: no set-up needed)
 ./x train ...  set up, build, then run \`rtrl train ...\` on the built-in track
 ./x test ...   set up, start Xvfb + openbox when no display is set, run \`cargo test --workspace ...\`,
-               then the libtorch-free build's tests (\`--no-default-features\`)
+               then the libtorch-free build's tests (\`--no-default-features\`), then the
+               Windows program's under Wine (tests/wine.rs)
+./x test-windows   set up, then only the Windows program's tests under Wine
+./x build-windows  build target/x86_64-pc-windows-gnu/release/rtrl.exe (no libtorch)
+./x dist windows   write dist/rtrl-windows-x86_64.zip: rtrl.exe, the OpenPlanet plugin, a quick start
 HELP
     ;;
   *) say "unknown command '$1' (try ./x help)"; exit 2 ;;

@@ -94,6 +94,9 @@ use no_torch::{NoTorchArgs as TrainArgs, NoTorchArgs as TrainerArgs, needs_libto
 use {train::TrainArgs, trainer::TrainerArgs};
 
 fn main() -> anyhow::Result<()> {
+    // Window sizes and captured pixels in physical pixels, whatever the desktop's scaling.
+    #[cfg(windows)]
+    capture::gdi::declare_dpi_awareness();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

@@ -6,6 +6,8 @@
 
 pub mod agent_view;
 mod frame;
+#[cfg(windows)]
+pub mod gdi;
 pub mod lidar;
 pub mod sequence;
 pub mod stack;

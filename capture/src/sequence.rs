@@ -182,7 +182,10 @@ impl SequenceWriter {
         records.sync_all().map_err(io_error(&self.partial))?;
         for index in 0..self.count {
             let path = self.partial.join(format!("{index:06}.png"));
-            File::open(&path)
+            // Opened for writing: Windows flushes only a handle that may write.
+            File::options()
+                .write(true)
+                .open(&path)
                 .and_then(|file| file.sync_all())
                 .map_err(io_error(&path))?;
         }
@@ -204,6 +207,9 @@ impl SequenceWriter {
         .and_then(|()| file.sync_all())
         .map_err(io_error(&meta_path))?;
         std::fs::rename(&self.partial, &self.destination).map_err(io_error(&self.destination))?;
+        // The rename made durable: on Unix by syncing the folder; Windows has no handle to a
+        // folder that can be synced (NTFS journals the rename itself).
+        #[cfg(unix)]
         if let Some(parent) = self
             .destination
             .parent()

@@ -1,6 +1,7 @@
 //! Live window capture: the game's window found by title and grabbed frame after frame, with
-//! `xcap` on every platform and, on Linux, a fast path that reuses one X connection and a
-//! shared-memory segment (MIT-SHM) for every frame.
+//! `xcap` on every platform and a fast path of rtrl's own on each: on Linux one X connection
+//! and a shared-memory segment (MIT-SHM) reused for every frame, on Windows one GDI bitmap
+//! (a DIB section) that the client area is copied into.
 
 use std::time::Instant;
 
@@ -45,12 +46,14 @@ pub enum WindowError {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum CaptureMethod {
-    /// The fast path where it works, else xcap.
+    /// The fast path: MIT-SHM on Linux (xcap where the X server lacks it), GDI on Windows.
     #[default]
     Auto,
     Xcap,
     /// MIT-SHM on one X connection (Linux only).
     Shm,
+    /// A GDI bitmap of the client area (Windows only).
+    Gdi,
 }
 
 impl std::str::FromStr for CaptureMethod {
@@ -61,8 +64,9 @@ impl std::str::FromStr for CaptureMethod {
             "auto" => Ok(Self::Auto),
             "xcap" => Ok(Self::Xcap),
             "shm" => Ok(Self::Shm),
+            "gdi" => Ok(Self::Gdi),
             _ => Err(format!(
-                "unknown capture method `{text}`: use auto, xcap or shm"
+                "unknown capture method `{text}`: use auto, xcap, shm (Linux) or gdi (Windows)"
             )),
         }
     }
@@ -72,6 +76,8 @@ enum Backend {
     Xcap(xcap::Window),
     #[cfg(target_os = "linux")]
     Shm(crate::x11_shm::ShmCapture),
+    #[cfg(windows)]
+    Gdi(crate::gdi::GdiCapture),
 }
 
 /// A window that frames are captured from.
@@ -103,6 +109,10 @@ impl WindowCapture {
             if std::env::var_os("DISPLAY").is_none() {
                 return Err(WindowError::NoDisplay);
             }
+        }
+        #[cfg(windows)]
+        if method != CaptureMethod::Xcap {
+            return Self::open_gdi(title, expected_size, method);
         }
         // Topmost first.
         let windows = xcap::Window::all().map_err(capture_error)?;
@@ -174,8 +184,14 @@ impl WindowCapture {
         height: u32,
         method: CaptureMethod,
     ) -> Result<Backend, WindowError> {
-        if method == CaptureMethod::Xcap {
-            return Ok(Backend::Xcap(window));
+        match method {
+            CaptureMethod::Xcap => return Ok(Backend::Xcap(window)),
+            CaptureMethod::Gdi => {
+                return Err(WindowError::Capture(
+                    "GDI capture exists only on Windows: use shm or xcap".into(),
+                ));
+            }
+            CaptureMethod::Auto | CaptureMethod::Shm => {}
         }
         let id = window.id().map_err(capture_error)?;
         match crate::x11_shm::ShmCapture::open(id, width, height) {
@@ -188,18 +204,34 @@ impl WindowCapture {
         }
     }
 
+    #[cfg(windows)]
+    fn open_gdi(
+        title: &str,
+        expected_size: Option<(u32, u32)>,
+        method: CaptureMethod,
+    ) -> Result<Self, WindowError> {
+        if method == CaptureMethod::Shm {
+            return Err(WindowError::Capture(
+                "MIT-SHM capture exists only on Linux (X11): use gdi or xcap".into(),
+            ));
+        }
+        let gdi = crate::gdi::GdiCapture::open(title, expected_size)?;
+        let (width, height) = gdi.size();
+        Ok(Self {
+            title: title.to_owned(),
+            width,
+            height,
+            backend: Backend::Gdi(gdi),
+        })
+    }
+
     #[cfg(not(target_os = "linux"))]
     fn backend(
         window: xcap::Window,
         _width: u32,
         _height: u32,
-        method: CaptureMethod,
+        _method: CaptureMethod,
     ) -> Result<Backend, WindowError> {
-        if method == CaptureMethod::Shm {
-            return Err(WindowError::Capture(
-                "MIT-SHM capture exists only on Linux (X11)".into(),
-            ));
-        }
         Ok(Backend::Xcap(window))
     }
 
@@ -207,12 +239,14 @@ impl WindowCapture {
         &self.title
     }
 
-    /// Which way frames are grabbed: `xcap` or `shm`.
+    /// Which way frames are grabbed: `xcap`, `shm` or `gdi`.
     pub fn method(&self) -> &'static str {
         match self.backend {
             Backend::Xcap(_) => "xcap",
             #[cfg(target_os = "linux")]
             Backend::Shm(_) => "shm",
+            #[cfg(windows)]
+            Backend::Gdi(_) => "gdi",
         }
     }
 
@@ -239,6 +273,12 @@ impl WindowCapture {
             Backend::Shm(shm) => {
                 let mut rgba = vec![0; 4 * self.width as usize * self.height as usize];
                 let captured_at = shm.capture_into(&mut rgba).map_err(capture_error)?;
+                Frame::from_rgba(self.width, self.height, rgba, captured_at).map_err(capture_error)
+            }
+            #[cfg(windows)]
+            Backend::Gdi(gdi) => {
+                let mut rgba = vec![0; 4 * self.width as usize * self.height as usize];
+                let captured_at = gdi.capture_into(&mut rgba)?;
                 Frame::from_rgba(self.width, self.height, rgba, captured_at).map_err(capture_error)
             }
         }

@@ -1,10 +1,13 @@
 //! The keyboard as a controller: gas held while gas > 0, brake while brake > 0,
 //! right while steer > 0.5, left while steer < −0.5; only key changes are sent; every key is
 //! released when the controller is dropped, panics included.
+//!
+//! Keys go out as the platform's games read them: XTEST key events on X11 (enigo), hardware
+//! scan codes through `SendInput` on Windows — games that read DirectInput, as TrackMania
+//! does, ignore virtual-key events, and the reference stack sends scan codes too.
 
 use std::time::Duration;
 
-use enigo::{Direction, Enigo, Key, Keyboard, Settings};
 use serde::{Deserialize, Serialize};
 
 use crate::{Action, ControlError, Controller};
@@ -47,6 +50,127 @@ impl Default for KeyboardConfig {
     }
 }
 
+/// A key rtrl presses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Key {
+    Up,
+    Down,
+    Left,
+    Right,
+    W,
+    S,
+    A,
+    D,
+    Delete,
+    Backspace,
+}
+
+impl Key {
+    /// The key's scan code (set 1, as Windows numbers them) and whether it is an extended key
+    /// (an `E0` prefix: the arrows and Delete of the navigation block).
+    #[cfg(windows)]
+    fn scan_code(self) -> (u16, bool) {
+        match self {
+            Key::Up => (0x48, true),
+            Key::Down => (0x50, true),
+            Key::Left => (0x4B, true),
+            Key::Right => (0x4D, true),
+            Key::W => (0x11, false),
+            Key::S => (0x1F, false),
+            Key::A => (0x1E, false),
+            Key::D => (0x20, false),
+            Key::Delete => (0x53, true),
+            Key::Backspace => (0x0E, false),
+        }
+    }
+}
+
+/// Sends key events: XTEST through enigo.
+#[cfg(not(windows))]
+struct KeySender(enigo::Enigo);
+
+#[cfg(not(windows))]
+impl KeySender {
+    fn new() -> Result<Self, ControlError> {
+        enigo::Enigo::new(&enigo::Settings::default())
+            .map(Self)
+            .map_err(|e| ControlError::Keyboard(e.to_string()))
+    }
+
+    fn send(&mut self, key: Key, press: bool) -> Result<(), ControlError> {
+        use enigo::{Direction, Keyboard};
+        let key = match key {
+            Key::Up => enigo::Key::UpArrow,
+            Key::Down => enigo::Key::DownArrow,
+            Key::Left => enigo::Key::LeftArrow,
+            Key::Right => enigo::Key::RightArrow,
+            Key::W => enigo::Key::Unicode('w'),
+            Key::S => enigo::Key::Unicode('s'),
+            Key::A => enigo::Key::Unicode('a'),
+            Key::D => enigo::Key::Unicode('d'),
+            Key::Delete => enigo::Key::Delete,
+            Key::Backspace => enigo::Key::Backspace,
+        };
+        let direction = if press {
+            Direction::Press
+        } else {
+            Direction::Release
+        };
+        self.0
+            .key(key, direction)
+            .map_err(|e| ControlError::Keyboard(e.to_string()))
+    }
+}
+
+/// Sends key events: scan codes through `SendInput`.
+#[cfg(windows)]
+struct KeySender;
+
+#[cfg(windows)]
+impl KeySender {
+    fn new() -> Result<Self, ControlError> {
+        Ok(Self)
+    }
+
+    fn send(&mut self, key: Key, press: bool) -> Result<(), ControlError> {
+        use windows_sys::Win32::UI::Input::KeyboardAndMouse::{
+            INPUT, INPUT_0, INPUT_KEYBOARD, KEYBDINPUT, KEYEVENTF_EXTENDEDKEY, KEYEVENTF_KEYUP,
+            KEYEVENTF_SCANCODE, SendInput,
+        };
+        let (scan, extended) = key.scan_code();
+        let mut flags = KEYEVENTF_SCANCODE;
+        if extended {
+            flags |= KEYEVENTF_EXTENDEDKEY;
+        }
+        if !press {
+            flags |= KEYEVENTF_KEYUP;
+        }
+        let input = INPUT {
+            r#type: INPUT_KEYBOARD,
+            Anonymous: INPUT_0 {
+                ki: KEYBDINPUT {
+                    wVk: 0,
+                    wScan: scan,
+                    dwFlags: flags,
+                    time: 0,
+                    dwExtraInfo: 0,
+                },
+            },
+        };
+        // SAFETY: one initialised INPUT and its size.
+        let sent = unsafe { SendInput(1, &input, std::mem::size_of::<INPUT>() as i32) };
+        if sent == 1 {
+            Ok(())
+        } else {
+            Err(ControlError::Keyboard(format!(
+                "SendInput refused {key:?}: {} (a game running as administrator only takes \
+                 keys from a program running as administrator too)",
+                std::io::Error::last_os_error()
+            )))
+        }
+    }
+}
+
 /// The four driving keys, in the order of [`Keys::held`].
 #[derive(Clone, Copy, Debug)]
 struct Keys([Key; 4]);
@@ -54,18 +178,8 @@ struct Keys([Key; 4]);
 impl Keys {
     fn of(layout: Layout) -> Self {
         Self(match layout {
-            Layout::Arrows => [
-                Key::UpArrow,
-                Key::DownArrow,
-                Key::LeftArrow,
-                Key::RightArrow,
-            ],
-            Layout::Wasd => [
-                Key::Unicode('w'),
-                Key::Unicode('s'),
-                Key::Unicode('a'),
-                Key::Unicode('d'),
-            ],
+            Layout::Arrows => [Key::Up, Key::Down, Key::Left, Key::Right],
+            Layout::Wasd => [Key::W, Key::S, Key::A, Key::D],
         })
     }
 
@@ -80,9 +194,9 @@ impl Keys {
     }
 }
 
-/// Drives the focused window with key presses (XTEST on X11, SendInput on Windows).
+/// Drives the focused window with key presses (XTEST on X11, scan codes on Windows).
 pub struct KeyboardController {
-    enigo: Enigo,
+    sender: KeySender,
     keys: Keys,
     respawn_key: Key,
     hold: Duration,
@@ -91,10 +205,8 @@ pub struct KeyboardController {
 
 impl KeyboardController {
     pub fn new(config: &KeyboardConfig) -> Result<Self, ControlError> {
-        let enigo =
-            Enigo::new(&Settings::default()).map_err(|e| ControlError::Keyboard(e.to_string()))?;
         Ok(Self {
-            enigo,
+            sender: KeySender::new()?,
             keys: Keys::of(config.layout),
             respawn_key: match config.respawn {
                 RespawnKey::Delete => Key::Delete,
@@ -103,12 +215,6 @@ impl KeyboardController {
             hold: Duration::from_millis(config.hold_ms),
             held: [false; 4],
         })
-    }
-
-    fn send(&mut self, key: Key, direction: Direction) -> Result<(), ControlError> {
-        self.enigo
-            .key(key, direction)
-            .map_err(|e| ControlError::Keyboard(e.to_string()))
     }
 
     /// Which of gas, brake, left, right are held now.
@@ -122,12 +228,7 @@ impl Controller for KeyboardController {
         let wanted = Keys::held(action);
         for (k, (key, want)) in self.keys.0.into_iter().zip(wanted).enumerate() {
             if want != self.held[k] {
-                let direction = if want {
-                    Direction::Press
-                } else {
-                    Direction::Release
-                };
-                self.send(key, direction)?;
+                self.sender.send(key, want)?;
                 self.held[k] = want;
             }
         }
@@ -140,9 +241,9 @@ impl Controller for KeyboardController {
 
     fn respawn(&mut self) -> Result<(), ControlError> {
         self.release_all()?;
-        self.send(self.respawn_key, Direction::Press)?;
+        self.sender.send(self.respawn_key, true)?;
         std::thread::sleep(self.hold);
-        self.send(self.respawn_key, Direction::Release)
+        self.sender.send(self.respawn_key, false)
     }
 }
 
@@ -150,7 +251,7 @@ impl Drop for KeyboardController {
     fn drop(&mut self) {
         // Every driving key, held or not as far as we know: a stuck key is the worst outcome.
         for key in self.keys.0 {
-            let _ = self.enigo.key(key, Direction::Release);
+            let _ = self.sender.send(key, false);
         }
     }
 }

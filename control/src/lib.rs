@@ -1,9 +1,9 @@
 //! Actions and the devices that apply them to a game.
 //!
-//! An action is `[gas, brake, steer] ∈ [-1, 1]³`. This crate maps it onto the
-//! keyboard (enigo) or a virtual gamepad (vigem-client, behind `cfg(windows)`), sends only
-//! changes, and releases every key and trigger on every exit path, panics included. It links
-//! no libtorch and type-checks for Windows.
+//! An action is `[gas, brake, steer] ∈ [-1, 1]³`. This crate maps it onto the keyboard
+//! (XTEST on X11, scan codes on Windows) or a virtual gamepad (vigem-client, behind
+//! `cfg(windows)`), sends only changes, and releases every key and trigger on every exit path,
+//! panics included. It links no libtorch and builds for Windows.
 
 mod action;
 #[cfg(windows)]

@@ -193,7 +193,11 @@ mod tests {
         let frame = &file.tensors["frame"];
         assert_eq!(frame.kind(), Kind::Uint8, "image bytes stay bytes");
         assert_eq!(Vec::<u8>::try_from(frame).unwrap(), [0, 7, 255]);
-        assert!(!folder.join("x.safetensors.partial").exists());
+        let left: Vec<_> = fs::read_dir(&folder)
+            .unwrap()
+            .map(|entry| entry.unwrap().file_name())
+            .collect();
+        assert_eq!(left, ["x.safetensors"], "no temporary file is left");
 
         let contents = fs::read(&path).unwrap();
         fs::write(&path, &contents[..contents.len() / 2]).unwrap();

@@ -17,6 +17,8 @@
 //! ```
 
 use std::fmt;
+
+use atomic_write_file::AtomicWriteFile;
 use std::fs::{self, File, OpenOptions};
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -77,28 +79,21 @@ fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> RunFolderError + '_ {
     }
 }
 
-/// Write to `path.partial`, fsync, rename over `path`, fsync the folder.
+/// Writes `contents` to `path` atomically: a hidden temporary file beside it (`.NAME.XXXXXX`)
+/// is written, synced and renamed over `path`, and on Unix the folder is synced too, so a
+/// crash leaves either the old file or the new one (and at worst a temporary file that names
+/// what it was for). Works on Windows, where a folder cannot be opened to sync it.
 pub fn write_atomically(path: &Path, contents: &[u8]) -> Result<(), RunFolderError> {
     let io = |source| RunFolderError::Io {
         path: path.into(),
         source,
     };
-    let folder = match path.parent() {
-        Some(folder) if !folder.as_os_str().is_empty() => folder,
-        _ => Path::new("."),
-    };
-    fs::create_dir_all(folder).map_err(io)?;
-    let mut partial = path.as_os_str().to_owned();
-    partial.push(".partial");
-    let partial = PathBuf::from(partial);
-    let mut file = File::create(&partial).map_err(io)?;
+    if let Some(folder) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        fs::create_dir_all(folder).map_err(io)?;
+    }
+    let mut file = AtomicWriteFile::open(path).map_err(io)?;
     file.write_all(contents).map_err(io)?;
-    file.sync_all().map_err(io)?;
-    drop(file);
-    fs::rename(&partial, path).map_err(io)?;
-    File::open(folder)
-        .and_then(|dir| dir.sync_all())
-        .map_err(io)
+    file.commit().map_err(io)
 }
 
 /// `value` as pretty JSON in `path`, atomically.

@@ -113,7 +113,8 @@ impl ReferencePath {
         Ok(demo)
     }
 
-    /// Writes the path atomically: a temporary file beside it, synced, renamed over `path`.
+    /// Writes the path atomically: a hidden temporary file beside it, synced, renamed over
+    /// `path` (and on Unix the folder synced), on Windows too.
     pub fn save(&self, path: &Path) -> Result<(), PathError> {
         let io = |source| PathError::Io {
             path: path.display().to_string(),
@@ -124,20 +125,9 @@ impl ReferencePath {
             *point = point.map(|v| (v * 1000.0).round() / 1000.0);
         }
         let text = serde_json::to_string(&rounded).expect("a path is plain data");
-        let mut temporary = path.as_os_str().to_owned();
-        temporary.push(".tmp");
-        let temporary = std::path::PathBuf::from(temporary);
-        let mut file = std::fs::File::create(&temporary).map_err(io)?;
-        file.write_all(text.as_bytes())
-            .and_then(|()| file.sync_all())
-            .map_err(io)?;
-        std::fs::rename(&temporary, path).map_err(io)?;
-        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-            std::fs::File::open(parent)
-                .and_then(|dir| dir.sync_all())
-                .map_err(io)?;
-        }
-        Ok(())
+        let mut file = atomic_write_file::AtomicWriteFile::open(path).map_err(io)?;
+        file.write_all(text.as_bytes()).map_err(io)?;
+        file.commit().map_err(io)
     }
 }
 

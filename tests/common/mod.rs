@@ -79,9 +79,15 @@ impl Drop for Running {
 
 /// Starts `rtrl sim ARGS --port 0` and returns it with the telemetry address it printed.
 pub fn start_sim(args: &[&str]) -> (Running, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_rtrl"))
-        .arg("sim")
-        .args(args)
+    let mut sim = Command::new(env!("CARGO_BIN_EXE_rtrl"));
+    sim.arg("sim").args(args);
+    start_sim_command(sim)
+}
+
+/// Starts `SIM --port 0` (an `rtrl sim` command, of this build or another) and returns it with
+/// the telemetry address it printed.
+pub fn start_sim_command(mut sim: Command) -> (Running, String) {
+    let mut child = sim
         .args(["--port", "0"])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -115,7 +121,7 @@ pub fn xdotool(args: &[&str]) -> String {
 }
 
 pub fn focus_sim_window() {
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let deadline = Instant::now() + Duration::from_secs(20);
     let window = loop {
         let found = Command::new("xdotool")
             .args(["search", "--name", "^rtrl-sim$"])
@@ -140,8 +146,14 @@ pub struct Spawned {
 impl Spawned {
     /// Starts `rtrl ARGS` (stderr to the test's stderr, for its logs).
     pub fn start(args: &[&str]) -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_rtrl"))
-            .args(args)
+        let mut rtrl = Command::new(env!("CARGO_BIN_EXE_rtrl"));
+        rtrl.args(args);
+        Self::start_command(rtrl)
+    }
+
+    /// Starts `command` (an `rtrl` of this build or another) the same way.
+    pub fn start_command(mut command: Command) -> Self {
+        let mut child = command
             .env_remove("RTRL_CONFIG")
             .env_remove("RTRL_TOKEN")
             .stdout(Stdio::piped())
