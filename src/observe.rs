@@ -30,7 +30,7 @@ pub struct CheckArgs {
     /// Title of the window to capture.
     #[arg(long, default_value = "rtrl-sim")]
     window: String,
-    /// Capture path: auto, xcap or shm.
+    /// Capture path: auto, xcap, shm (Linux) or gdi (Windows).
     #[arg(long, default_value = "auto")]
     method: CaptureMethod,
     /// Where pictures go: a PNG file for --frame, a folder for --live.
@@ -173,7 +173,7 @@ pub struct CaptureArgs {
     /// Frames per second.
     #[arg(long, default_value_t = 20.0)]
     fps: f64,
-    /// Capture path: auto, xcap or shm.
+    /// Capture path: auto, xcap, shm (Linux) or gdi (Windows).
     #[arg(long, default_value = "auto")]
     method: CaptureMethod,
     /// Store the telemetry feed's newest frame with every frame (a demonstration for

@@ -16,8 +16,8 @@ use windows_sys::Win32::UI::HiDpi::{
     DPI_AWARENESS_CONTEXT_PER_MONITOR_AWARE_V2, SetProcessDpiAwarenessContext,
 };
 use windows_sys::Win32::UI::WindowsAndMessaging::{
-    EnumWindows, FindWindowW, GW_HWNDPREV, GetClientRect, GetWindow, GetWindowRect, GetWindowTextW,
-    IsIconic, IsWindowVisible,
+    EnumWindows, FindWindowW, GW_HWNDPREV, GWL_EXSTYLE, GetClientRect, GetWindow, GetWindowLongW,
+    GetWindowRect, GetWindowTextW, IsIconic, IsWindowVisible, WS_EX_TRANSPARENT,
 };
 
 use crate::window::WindowError;
@@ -98,6 +98,8 @@ fn overlaps(a: &RECT, b: &RECT) -> bool {
 }
 
 /// The title of a visible window above `window` in the z-order that covers part of `area`.
+/// Click-through windows (`WS_EX_TRANSPARENT`: the full-screen overlays of GPU drivers and
+/// recorders) are not counted: they draw nothing over the game, or draw into it.
 fn covered_by(window: HWND, area: &RECT) -> Option<String> {
     let mut above = window;
     loop {
@@ -106,7 +108,10 @@ fn covered_by(window: HWND, area: &RECT) -> Option<String> {
         if above.is_null() {
             return None;
         }
-        if !is_shown(above) {
+        // SAFETY: a plain query of a window handle.
+        let click_through =
+            unsafe { GetWindowLongW(above, GWL_EXSTYLE) } as u32 & WS_EX_TRANSPARENT != 0;
+        if !is_shown(above) || click_through {
             continue;
         }
         let mut rect = RECT {

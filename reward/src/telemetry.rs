@@ -50,12 +50,12 @@ impl Telemetry {
             speed: self.speed / KMH_PER_MS,
             ..*self
         }
-        .to_floats_bytes()
+        .float_bytes()
     }
 
     /// Telemetry of a plain frame, whose speed is in m/s.
     pub fn from_plain_bytes(bytes: &[u8; FRAME_BYTES]) -> Self {
-        let frame = Self::from_floats_bytes(bytes);
+        let frame = Self::from_float_bytes(bytes);
         Self {
             speed: frame.speed * KMH_PER_MS,
             ..frame
@@ -63,7 +63,7 @@ impl Telemetry {
     }
 
     /// The 11 floats as they are, speed in km/h (the body of an extended frame).
-    fn to_floats_bytes(&self) -> [u8; FRAME_BYTES] {
+    fn float_bytes(&self) -> [u8; FRAME_BYTES] {
         let mut bytes = [0; FRAME_BYTES];
         for (chunk, value) in bytes.chunks_exact_mut(4).zip(self.to_array()) {
             chunk.copy_from_slice(&value.to_le_bytes());
@@ -71,7 +71,7 @@ impl Telemetry {
         bytes
     }
 
-    fn from_floats_bytes(bytes: &[u8; FRAME_BYTES]) -> Self {
+    fn from_float_bytes(bytes: &[u8; FRAME_BYTES]) -> Self {
         let mut values = [0.0; 11];
         for (value, chunk) in values.iter_mut().zip(bytes.chunks_exact(4)) {
             *value = f32::from_le_bytes(chunk.try_into().expect("4-byte chunk"));
@@ -84,7 +84,7 @@ impl Telemetry {
         let mut bytes = [0; EXTENDED_BYTES];
         bytes[..4].copy_from_slice(&EXTENDED_MAGIC);
         bytes[4..8].copy_from_slice(&EXTENDED_VERSION.to_le_bytes());
-        bytes[8..52].copy_from_slice(&self.to_floats_bytes());
+        bytes[8..52].copy_from_slice(&self.float_bytes());
         bytes[52..].copy_from_slice(&game_time_ms.to_le_bytes());
         bytes
     }
@@ -98,7 +98,7 @@ impl Telemetry {
         }
         let floats: &[u8; FRAME_BYTES] = bytes[8..52].try_into().expect("44 bytes");
         let game_time = u32::from_le_bytes(bytes[52..].try_into().expect("4 bytes"));
-        Some((Self::from_floats_bytes(floats), game_time))
+        Some((Self::from_float_bytes(floats), game_time))
     }
 
     pub fn to_array(&self) -> [f32; 11] {
