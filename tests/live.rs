@@ -212,22 +212,6 @@ fn live_toml(address: &str, track: &str) -> String {
     format!("[live]\ntelemetry = \"{address}\"\ntrack = \"{track}\"\ntelemetry_timeout = 5.0\n")
 }
 
-/// The run folder of an SAC policy trained in the synthetic env on the oval until it laps
-/// (small networks; the budget is what this takes with seed 1 on this project's machines).
-const OVAL_TRAINING: &str = "seed = 1
-[learner]
-hidden = [64, 64]
-batch_size = 64
-[train]
-steps = 8000
-start_steps = 1000
-eval_every = 1000
-eval_episodes = 1
-checkpoint_every = 4000
-final_eval_episodes = 1
-report_every = 1000
-";
-
 #[test]
 fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
     let Some(_display) = take_display() else {
@@ -235,7 +219,7 @@ fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
     };
     let dir = tempfile::tempdir().unwrap();
     let training = dir.path().join("train.toml");
-    std::fs::write(&training, OVAL_TRAINING).unwrap();
+    std::fs::write(&training, common::OVAL_TRAINING).unwrap();
     let run = dir.path().join("oval");
     // Trained by the default build; in the libtorch-free build, by the one RTRL_TORCH_BIN
     // names, and driven by this one.

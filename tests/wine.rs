@@ -59,30 +59,14 @@ fn json_lines(stdout: &str) -> Vec<serde_json::Value> {
         .collect()
 }
 
-/// An SAC policy trained in the synthetic env on the oval until it laps (the budget of the
-/// Linux live test), trained once by this build for every test here.
+/// An SAC policy trained in the synthetic env on the oval until it laps (the Linux live test's
+/// config), trained once by this build for every test here.
 fn oval_policy() -> &'static (tempfile::TempDir, PathBuf, PathBuf) {
     static POLICY: OnceLock<(tempfile::TempDir, PathBuf, PathBuf)> = OnceLock::new();
     POLICY.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let config = dir.path().join("train.toml");
-        std::fs::write(
-            &config,
-            "seed = 1
-[learner]
-hidden = [64, 64]
-batch_size = 64
-[train]
-steps = 8000
-start_steps = 1000
-eval_every = 1000
-eval_episodes = 1
-checkpoint_every = 4000
-final_eval_episodes = 1
-report_every = 1000
-",
-        )
-        .unwrap();
+        std::fs::write(&config, common::OVAL_TRAINING).unwrap();
         let run = dir.path().join("oval");
         let trained = common::rtrl_that_trains(
             &config,
@@ -91,6 +75,20 @@ report_every = 1000
         assert!(trained.status.success(), "{}", text(&trained.stderr));
         (dir, config, run)
     })
+}
+
+/// `rtrl.exe sim --headless --autopilot` on the oval, four times faster than real time, and the
+/// address of its telemetry.
+fn autopilot_feed() -> (common::Running, String) {
+    start_sim_command(windows_rtrl(&[
+        "sim",
+        "--headless",
+        "--autopilot",
+        "--track",
+        "oval",
+        "--time-scale",
+        "4",
+    ]))
 }
 
 /// `[live]` for the sim window at `address` showing the oval.
@@ -126,15 +124,7 @@ fn drive_live(dir: &Path, address: &str) -> Output {
 #[test]
 #[ignore = "needs Wine and the Windows build: ./x test runs it"]
 fn the_windows_sim_serves_telemetry_that_the_linux_client_reads_to_the_finish() {
-    let (_sim, address) = start_sim_command(windows_rtrl(&[
-        "sim",
-        "--headless",
-        "--autopilot",
-        "--track",
-        "oval",
-        "--time-scale",
-        "4",
-    ]));
+    let (_sim, address) = autopilot_feed();
     let client = TelemetryClient::connect(&address).unwrap();
     let first = client.wait_newer(0, Duration::from_secs(20)).unwrap();
     let (mut newest, mut top_speed) = (first, 0.0f32);
@@ -279,6 +269,9 @@ cert = \"{creds}{sep}relay.crt\"
 key = \"{creds}{sep}relay.key\"
 publish_every = 25
 batch_steps = 25
+# At the next step, not the next episode: a random driver's first live episode may outlast
+# the run.
+swap = \"immediate\"
 "
         )
     };
@@ -361,15 +354,7 @@ fn the_windows_writers_write_what_linux_reads_and_replace_what_was_there() {
         .unwrap();
     assert!(recorded.status.success(), "{}", text(&recorded.stderr));
     let first = std::fs::read(&path).unwrap();
-    let (feed, address) = start_sim_command(windows_rtrl(&[
-        "sim",
-        "--headless",
-        "--autopilot",
-        "--track",
-        "oval",
-        "--time-scale",
-        "4",
-    ]));
+    let (feed, address) = autopilot_feed();
     let recorded = windows_rtrl(&["record", "--map", "M", "--telemetry", &address])
         .current_dir(dir.path())
         .output()

@@ -174,17 +174,7 @@ impl GdiCapture {
             (area.right - area.left) as u32,
             (area.bottom - area.top) as u32,
         );
-        if let Some((expected_width, expected_height)) = expected_size
-            && (width, height) != (expected_width, expected_height)
-        {
-            return Err(WindowError::WrongSize {
-                title: title.to_owned(),
-                width,
-                height,
-                expected_width,
-                expected_height,
-            });
-        }
+        WindowError::check_size(title, (width, height), expected_size)?;
         if width == 0 || height == 0 {
             return Err(WindowError::Capture(format!(
                 "the window `{title}` has an empty client area"
@@ -260,15 +250,7 @@ impl GdiCapture {
             (area.right - area.left) as u32,
             (area.bottom - area.top) as u32,
         );
-        if size != (self.width, self.height) {
-            return Err(WindowError::WrongSize {
-                title: title_of(self.window),
-                width: size.0,
-                height: size.1,
-                expected_width: self.width,
-                expected_height: self.height,
-            });
-        }
+        WindowError::check_size(&title_of(self.window), size, Some(self.size()))?;
         let (width, height) = (self.width as i32, self.height as i32);
         // SAFETY: both DCs are alive; the bitmap selected into the memory DC is this size.
         let copied = unsafe {

@@ -42,6 +42,26 @@ pub enum WindowError {
     Capture(String),
 }
 
+impl WindowError {
+    /// `Ok` when the window `title` is `size`, or when no size is expected.
+    pub(crate) fn check_size(
+        title: &str,
+        size: (u32, u32),
+        expected: Option<(u32, u32)>,
+    ) -> Result<(), WindowError> {
+        match expected {
+            Some(expected) if size != expected => Err(WindowError::WrongSize {
+                title: title.to_owned(),
+                width: size.0,
+                height: size.1,
+                expected_width: expected.0,
+                expected_height: expected.1,
+            }),
+            _ => Ok(()),
+        }
+    }
+}
+
 /// How frames are grabbed.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -157,17 +177,7 @@ impl WindowCapture {
                 });
             }
         }
-        if let Some((expected_width, expected_height)) = expected_size
-            && (width, height) != (expected_width, expected_height)
-        {
-            return Err(WindowError::WrongSize {
-                title: title.to_owned(),
-                width,
-                height,
-                expected_width,
-                expected_height,
-            });
-        }
+        WindowError::check_size(title, (width, height), expected_size)?;
         let backend = Self::backend(window, width, height, method)?;
         Ok(Self {
             title: title.to_owned(),
@@ -257,15 +267,7 @@ impl WindowCapture {
                 let image = window.capture_image().map_err(capture_error)?;
                 let captured_at = Instant::now();
                 let (width, height) = image.dimensions();
-                if (width, height) != (self.width, self.height) {
-                    return Err(WindowError::WrongSize {
-                        title: self.title.clone(),
-                        width,
-                        height,
-                        expected_width: self.width,
-                        expected_height: self.height,
-                    });
-                }
+                WindowError::check_size(&self.title, (width, height), Some(self.size()))?;
                 Frame::from_rgba(width, height, image.into_raw(), captured_at)
                     .map_err(capture_error)
             }

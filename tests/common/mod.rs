@@ -48,6 +48,22 @@ pub fn rtrl_that_trains(config: &std::path::Path, args: &[&str]) -> Output {
         .expect("run the training rtrl binary")
 }
 
+/// The config of an SAC policy trained in the synthetic env on the oval until it laps
+/// (small networks; the budget is what this takes with seed 1 on this project's machines).
+pub const OVAL_TRAINING: &str = "seed = 1
+[learner]
+hidden = [64, 64]
+batch_size = 64
+[train]
+steps = 8000
+start_steps = 1000
+eval_every = 1000
+eval_episodes = 1
+checkpoint_every = 4000
+final_eval_episodes = 1
+report_every = 1000
+";
+
 pub fn text(bytes: &[u8]) -> String {
     String::from_utf8_lossy(bytes).into_owned()
 }
