@@ -85,29 +85,28 @@ fn observations_are_captured_at_the_configured_offset() {
         let log = log.lock().unwrap();
         // The clock starts as the reset sends the default action; step k starts k periods on.
         let clock = log.sent[0].0;
-        let mut errors: Vec<f64> = log
+        // How late each capture came after its due time, k periods and the offset on.
+        let mut lateness: Vec<f64> = log
             .captured
             .iter()
             .enumerate()
-            .map(|(k, captured)| (ms(*captured - clock) - k as f64 * period - offset).abs())
+            .map(|(k, captured)| ms(*captured - clock) - k as f64 * period - offset)
             .collect();
-        errors.sort_by(f64::total_cmp);
-        let within = errors.iter().filter(|&&e| e <= 1.0).count();
-        let worst = errors[errors.len() - 1];
-        // What is tested is where in the step the capture falls, not how fast the machine is:
-        // scheduler hiccups of a shared 2-core CI machine delay some captures (85/100 within
-        // 1 ms, the worst 2.1 ms, in one CI run). So: most within 1 ms, the median below
-        // 0.2 ms (a capture at the step's start or end is 2 ms off or more), and none off by
-        // half a period.
-        assert!(
-            within * 100 >= 75 * errors.len() && worst < 0.5 * period,
-            "{hz} Hz: {within}/{} captures within 1 ms of {offset} ms into the step, worst {worst:.3} ms",
-            errors.len(),
+        lateness.sort_by(f64::total_cmp);
+        let (earliest, median, latest) = (
+            lateness[0],
+            lateness[lateness.len() / 2],
+            lateness[lateness.len() - 1],
         );
+        // What is tested is where in the step the capture falls, not how fast the machine is.
+        // A loaded machine only delays captures (85/100 within 1 ms, the worst 2.1 ms late, in
+        // one CI run; fewer within 1 ms on a busier one), so: none early (a capture timed from
+        // the step's start would be the offset early), the median within 1 ms (one at the
+        // step's end would be 2 ms late at 100 Hz, 10 ms at 20 Hz), none half a period late.
         assert!(
-            errors[errors.len() / 2] < 0.2,
-            "{hz} Hz: median error {:.3} ms",
-            errors[errors.len() / 2]
+            earliest > -0.5 && median < 1.0 && latest < 0.5 * period,
+            "{hz} Hz: captures due {offset} ms into the step came {earliest:.3} / {median:.3} / \
+             {latest:.3} ms late (earliest / median / latest)"
         );
     }
 }
