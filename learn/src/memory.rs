@@ -1,7 +1,9 @@
 //! Replay memory of steps (x, a, r, x′, terminal, end, delays of x′) in flat ring arrays, with
 //! uniform sampling of single transitions (SAC) or of windows of K consecutive steps (DCAC,
 //! RTAC with K = 1). A terminal step ends its episode without bootstrap; a truncated one keeps
-//! its real x′; `end` marks both, so windows know where an episode stops. Image stacks are kept
+//! its real x′; `end` marks both, and every break of a trajectory (a step whose x is not the
+//! previous step's x′: interleaved workers, a lost batch, a resumed run), so that windows
+//! know where the steps stop continuing one another. Image stacks are kept
 //! as their frames, each frame once ([`FrameStore`]), and rebuilt when sampled.
 
 use crate::checkpoint::StateError;
@@ -54,7 +56,8 @@ pub struct Windows {
     pub rewards: Tensor,
     /// 1 where the transition into xᵢ was terminal, `[B, K]`.
     pub terminals: Tensor,
-    /// 1 where the transition into xᵢ ended the episode, `[B, K]` int64.
+    /// 1 where the transition into xᵢ ended the episode or the next stored step does not
+    /// continue from xᵢ, `[B, K]` int64.
     pub ends: Tensor,
     /// ωᵢ and αᵢ of x₁ … x_K, `[B, K]` int64.
     pub omega: Tensor,
@@ -156,6 +159,15 @@ impl FrameStore {
         self.store_stack(next, &observation_ids, &mut next_ids);
         self.observation_ids[slot * depth..(slot + 1) * depth].copy_from_slice(&observation_ids);
         self.next_ids[slot * depth..(slot + 1) * depth].copy_from_slice(&next_ids);
+    }
+
+    /// Whether x′ of `slot` is the image stack `stack`.
+    fn next_stack_is(&self, slot: usize, stack: &[u8]) -> bool {
+        let depth = self.shape.depth;
+        self.next_ids[slot * depth..(slot + 1) * depth]
+            .iter()
+            .zip(stack.chunks_exact(self.frame_len()))
+            .all(|(&id, frame)| self.holds(id) && self.frame(id) == frame)
     }
 
     /// Whether every frame slot `slot` names is still held.
@@ -376,6 +388,13 @@ impl ReplayMemory {
     pub fn push(&mut self, step: &Transition<'_>) {
         let (o, a, k) = (self.observation_dim, self.action_dim, self.next);
         let newest = (self.len > 0).then(|| (k + self.capacity - 1) % self.capacity);
+        if let Some(previous) = newest
+            && !self.continues(previous, step.observation)
+        {
+            // Another worker's batch, a batch lost on the way, a resumed run's new episode: the
+            // previous step's trajectory stops there, and no window may run on past it.
+            self.ends[previous] = 1.0;
+        }
         if self.len == self.capacity {
             self.len -= 1;
         }
@@ -402,6 +421,16 @@ impl ReplayMemory {
         self.alpha[k] = delays.alpha as f32;
         self.next = (k + 1) % self.capacity;
         self.len += 1;
+    }
+
+    /// Whether a step from `observation` continues the step at `slot`: its x is that step's x′.
+    fn continues(&self, slot: usize, observation: &Observation) -> bool {
+        let o = self.observation_dim;
+        self.next_observations[slot * o..(slot + 1) * o] == observation.floats[..]
+            && self
+                .frames
+                .as_ref()
+                .is_none_or(|frames| frames.next_stack_is(slot, image_stack(observation)))
     }
 
     /// The slot of the step `age` places after the oldest one.
@@ -662,6 +691,92 @@ mod tests {
         }
         // Windows start at steps 3 … 6: a start at 7 would need step 9, which is not there.
         assert_eq!(starts.into_iter().collect::<Vec<_>>(), vec![3, 4, 5, 6]);
+    }
+
+    /// Steps `from..to` of trajectory `id`: x = (id, k), x′ = (id, k + 1), no episode end.
+    fn push_trajectory(memory: &mut ReplayMemory, id: usize, steps: std::ops::Range<usize>) {
+        for k in steps {
+            let (id, x) = (id as f32, k as f32);
+            memory.push(&Transition {
+                observation: &floats(&[id, x]),
+                action: &[0.0],
+                reward: 0.0,
+                next_observation: &floats(&[id, x + 1.0]),
+                terminal: false,
+                end: false,
+                delays: Some(Delays {
+                    omega: 9,
+                    alpha: 1,
+                    kappa: 0,
+                }),
+            });
+        }
+    }
+
+    /// Samples windows of 4 and checks that the states x₀ … x_n of each window's valid part
+    /// (delays long enough that only a break of the trajectory ends it) continue one another;
+    /// returns how many windows stopped short of 4.
+    fn check_valid_parts_are_one_trajectory(memory: &ReplayMemory, seed: u64) -> usize {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let windows = memory.sample_windows(256, 4, &mut rng, Device::Cpu);
+        let n = crate::dcac::valid_length(&windows.omega, &windows.alpha, &windows.ends);
+        let n = Vec::<i64>::try_from(n).unwrap();
+        let first = Vec::<f32>::try_from(windows.first.floats.flatten(0, -1)).unwrap();
+        let next = Vec::<f32>::try_from(windows.next.floats.flatten(0, -1)).unwrap();
+        for (w, &n) in n.iter().enumerate() {
+            let (id, start) = (first[2 * w], first[2 * w + 1]);
+            for i in 0..n as usize {
+                let x = (next[8 * w + 2 * i], next[8 * w + 2 * i + 1]);
+                assert_eq!(
+                    x,
+                    (id, start + i as f32 + 1.0),
+                    "window from {id}:{start}, valid length {n}: x_{} belongs elsewhere",
+                    i + 1
+                );
+            }
+        }
+        n.iter().filter(|&&n| n < 4).count()
+    }
+
+    #[test]
+    fn windows_stop_where_batches_of_two_workers_interleave() {
+        let mut memory = ReplayMemory::new(100, InputShape::floats(2), 1);
+        for batch in 0..4 {
+            let steps = 5 * batch..5 * (batch + 1);
+            push_trajectory(&mut memory, 1, steps.clone());
+            push_trajectory(&mut memory, 2, steps);
+        }
+        let cut = check_valid_parts_are_one_trajectory(&memory, 7);
+        assert!(cut > 0, "some windows cross from one worker to the other");
+    }
+
+    #[test]
+    fn windows_stop_at_a_dropped_batch() {
+        let mut memory = ReplayMemory::new(100, InputShape::floats(2), 1);
+        push_trajectory(&mut memory, 1, 0..6);
+        push_trajectory(&mut memory, 1, 12..18); // steps 6 … 11 never arrived
+        let cut = check_valid_parts_are_one_trajectory(&memory, 8);
+        assert!(cut > 0);
+    }
+
+    #[test]
+    fn windows_stop_where_a_resumed_run_began_a_new_episode() {
+        // The run stopped mid-episode (no end flag) and its checkpoint kept the memory.
+        let mut memory = ReplayMemory::new(100, InputShape::floats(2), 1);
+        push_trajectory(&mut memory, 1, 0..6);
+        let saved: HashMap<String, Tensor> = memory.state().into_iter().collect();
+        let mut resumed = ReplayMemory::new(100, InputShape::floats(2), 1);
+        resumed.load_state(&saved).unwrap();
+        // The resumed run starts with a reset.
+        push_trajectory(&mut resumed, 2, 0..6);
+        let cut = check_valid_parts_are_one_trajectory(&resumed, 9);
+        assert!(cut > 0);
+        // A trajectory that does continue is not cut: windows starting at 0 … 2 of the
+        // first run keep all 4 states.
+        let mut whole = ReplayMemory::new(100, InputShape::floats(2), 1);
+        push_trajectory(&mut whole, 1, 0..3);
+        push_trajectory(&mut whole, 1, 3..7);
+        assert_eq!(check_valid_parts_are_one_trajectory(&whole, 10), 0);
     }
 
     const SHAPE: ImageShape = ImageShape { depth: 3, side: 2 };
