@@ -382,3 +382,53 @@ fn continuous_capture_restarts_with_each_episode_and_stops_at_its_end() {
     std::thread::sleep(Duration::from_millis(100));
     assert_eq!(captured, log.lock().unwrap().captured.len());
 }
+
+#[test]
+fn a_late_call_does_not_age_the_observation_it_returns() {
+    let _one = one_at_a_time();
+    // 50 Hz (20 ms steps), captures of 30 ms; every other call comes 10 ms after its step's
+    // end (within the 3-step timeout), and that lateness must not age the observation.
+    let (interface, log) = ScriptedWorld::new(vec![-1.0]);
+    let interface = interface.with_observe_time(Duration::from_millis(30));
+    let config = RealTimeConfig {
+        timeout_factor: 3.0,
+        ..continuous(50.0, 6, 100_000)
+    };
+    let mut env = RealTimeEnv::new(interface, config).unwrap();
+    env.reset(None).unwrap();
+    let (mut exact, mut steps) = (0, 0);
+    for k in 0..120 {
+        if k % 2 == 1 {
+            std::thread::sleep(Duration::from_millis(30));
+        }
+        let step = env.step(&[k as f32]).unwrap();
+        let omega = step
+            .info
+            .delays
+            .expect("continuous capture measures ω")
+            .omega;
+        // The true ω: the actions sent (each at its step's start) after the capture began,
+        // before the one this call sends.
+        let log = log.lock().unwrap();
+        let count = step.observation.floats[0] as usize;
+        if count == 0 {
+            continue; // the reset's observation, while the first capture is still under way
+        }
+        let captured = log.captured[count - 1];
+        let before_this_call = &log.sent[..log.sent.len() - 1];
+        let sent_after = before_this_call
+            .iter()
+            .filter(|(at, _)| *at > captured)
+            .count();
+        assert!(
+            omega <= sent_after,
+            "step {k}: ω = {omega}, but only {sent_after} actions went out after the capture"
+        );
+        exact += usize::from(omega == sent_after);
+        steps += 1;
+    }
+    assert!(
+        exact * 50 >= steps * 49,
+        "ω exact in {exact} of {steps} steps"
+    );
+}

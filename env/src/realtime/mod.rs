@@ -13,6 +13,7 @@ mod capture;
 mod config;
 mod timing;
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -87,6 +88,8 @@ pub struct RealTimeEnv<I: RealTimeInterface> {
     paused: Option<Result<Newest, EnvError>>,
     previous_start: Option<Instant>,
     returned_at: Option<Instant>,
+    /// When the newest actions were sent, oldest first (ω in high-rate mode).
+    sent: VecDeque<Instant>,
     steps: usize,
     benchmarks: Benchmarks,
 }
@@ -102,6 +105,7 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
         let capture = CaptureThread::start(interface.clone())?;
         Ok(Self {
             actions: ActionBuffer::new(config.act_buf_len, action_space.dim),
+            sent: VecDeque::with_capacity(config.act_buf_len + 1),
             interface,
             config,
             observation_space,
@@ -152,6 +156,11 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
         let started = Instant::now();
         self.interface.send_control(action)?;
         let send_control = started.elapsed();
+        // The buffer's actions and one more: enough to tell a delay past the buffer.
+        if self.sent.len() > self.config.act_buf_len {
+            self.sent.pop_front();
+        }
+        self.sent.push_back(started);
         let first_capture = nominal_start + self.config.obs_capture();
         let (end, period) = (
             nominal_start + self.config.time_step(),
@@ -183,10 +192,20 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
         }
     }
 
-    /// ω: whole steps since the observation's capture, as far as the action buffer covers
-    /// (α = 1, κ = 0: an action takes effect when sent, one step after it was computed).
-    fn measured_delays(&mut self, age: Duration) -> Delays {
-        let omega = (age.as_secs_f64() / self.config.time_step).floor() as usize;
+    /// In step mode an observation is captured during the step before its action is sent:
+    /// ω = 0, α = 1 (the action takes effect when sent, one step after it was computed), κ = 0.
+    const STEP_MODE_DELAYS: Delays = Delays {
+        omega: 0,
+        alpha: 1,
+        kappa: 0,
+    };
+
+    /// ω: how many of the buffered actions were sent after the observation's capture — what
+    /// the capture cannot show — as far as the action buffer covers (α = 1, κ = 0 as in step
+    /// mode). Counted from the send times, not from the call's: a late call does not age the
+    /// observation, and an action sent late is not taken for one sent on time.
+    fn measured_delays(&mut self, captured: Instant) -> Delays {
+        let omega = self.sent.iter().filter(|&&sent| sent > captured).count();
         let covered = self.config.act_buf_len.saturating_sub(1);
         if omega > covered {
             self.benchmarks.uncovered_delays += 1;
@@ -272,6 +291,7 @@ impl<I: RealTimeInterface> Env for RealTimeEnv<I> {
         self.actions.reset(&self.default_action);
         self.steps = 0;
         self.previous_start = None;
+        self.sent.clear();
         if self.continuous() {
             self.capture.remember(Newest {
                 observed: Observed {
@@ -309,12 +329,16 @@ impl<I: RealTimeInterface> Env for RealTimeEnv<I> {
             (None, None) => return Err(EnvError::EpisodeOver),
         };
         let Newest { observed, captured } = newest;
-        let age = captured.elapsed();
-        push_window(&mut self.benchmarks.observation_age, age.as_secs_f64());
+        push_window(
+            &mut self.benchmarks.observation_age,
+            captured.elapsed().as_secs_f64(),
+        );
         let mut info = observed.info;
-        if self.continuous() {
-            info.delays = Some(self.measured_delays(age));
-        }
+        info.delays = Some(if self.continuous() {
+            self.measured_delays(captured)
+        } else {
+            Self::STEP_MODE_DELAYS
+        });
         self.actions.push(action);
         self.steps += 1;
         let truncated = !observed.terminated && self.steps >= self.config.ep_max_length;
