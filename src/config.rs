@@ -67,7 +67,34 @@ impl Config {
         config.learner.validate()?;
         config.train.validate()?;
         config.remote.validate()?;
+        config.check_delays()?;
         Ok(config)
+    }
+
+    /// RTAC and DCAC need a total delay of at least one step, known for every stored step:
+    /// a synthetic track without the delay wrapper has `[sim] action_delay`, a recorded
+    /// demonstration none that is known.
+    pub fn check_delays(&self) -> anyhow::Result<()> {
+        let algorithm = self.learner.algorithm;
+        if algorithm == learn::Algorithm::Sac || self.train.delayed {
+            return Ok(());
+        }
+        if self.train.env == EnvKind::Sim && self.sim.action_delay == 0 {
+            anyhow::bail!(
+                "{} needs a total delay of at least one step, and [sim] action_delay = 0 \
+                 applies each action before the next observation: use algorithm = \"sac\", \
+                 action_delay ≥ 1 or [train] delayed = true",
+                algorithm.name()
+            );
+        }
+        if !self.train.demonstrations.is_empty() {
+            anyhow::bail!(
+                "{} needs each step's delays, and a recorded demonstration does not know them: \
+                 use algorithm = \"sac\" with [train] demonstrations",
+                algorithm.name()
+            );
+        }
+        Ok(())
     }
 
     /// What the racing envs share, from this config.
@@ -151,6 +178,26 @@ mod tests {
         let text = format!("{err:#}");
         assert!(text.contains("unknown field `sed`"), "{text}");
         assert!(text.contains("line 2"), "{text}");
+    }
+
+    #[test]
+    fn rtac_and_dcac_without_a_delay_are_refused() {
+        for algorithm in ["rtac", "dcac"] {
+            let zero = format!("[learner]\nalgorithm = \"{algorithm}\"\n[sim]\naction_delay = 0\n");
+            let err = format!("{:#}", Config::parse(&zero).unwrap_err());
+            assert!(err.contains("action_delay = 0"), "{err}");
+            // The delay wrapper's own delays are at least one step.
+            assert!(Config::parse(&format!("{zero}[train]\ndelayed = true\n")).is_ok());
+            let demonstrations = format!(
+                "[learner]\nalgorithm = \"{algorithm}\"\n[train]\ndemonstrations = [\"d\"]\n"
+            );
+            let err = format!("{:#}", Config::parse(&demonstrations).unwrap_err());
+            assert!(err.contains("demonstration"), "{err}");
+        }
+        assert!(
+            Config::parse("[sim]\naction_delay = 0\n").is_ok(),
+            "SAC needs no delay"
+        );
     }
 
     #[test]

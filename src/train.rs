@@ -93,6 +93,7 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
         config.train.env = env;
     }
     config.train.delayed |= args.delayed;
+    config.check_delays()?;
     if args.live {
         return crate::train_live::train_live(config, &dir, args.resume.is_some());
     }

@@ -16,7 +16,9 @@ use tracks::{Autopilot, CarParams, StartSpread, Track, World};
 
 use super::observation::{ActionBuffer, ObservationBuilder, Pipeline};
 use super::realtime::RealTimeConfig;
-use super::{ActionSpace, Env, EnvError, Info, Observation, ObservationSpace, Step, check_action};
+use super::{
+    ActionSpace, Delays, Env, EnvError, Info, Observation, ObservationSpace, Step, check_action,
+};
 
 /// Metres between the reference path's points.
 const PATH_SPACING: f64 = 0.1;
@@ -127,6 +129,17 @@ impl SimEnv {
 
     pub fn world(&self) -> &World {
         &self.world
+    }
+
+    /// The constant delays of [`SimConfig::action_delay`] = d: an observation is fresh (ω = 0)
+    /// and shows the action chosen d steps before it (α = d) — none of the d newest in its
+    /// buffer; the world applies next the one chosen d − 1 steps before (κ).
+    fn known_delays(&self) -> Delays {
+        Delays {
+            omega: 0,
+            alpha: self.action_delay,
+            kappa: self.action_delay.saturating_sub(1),
+        }
     }
 
     fn observe(&mut self, first: bool) -> Result<Observation, EnvError> {
@@ -242,7 +255,7 @@ impl Env for SimEnv {
                 path_index: Some(reward.index),
                 position: Some(position),
                 lap_time: self.world.finish_time(),
-                delays: None,
+                delays: Some(self.known_delays()),
             },
         })
     }

@@ -80,6 +80,33 @@ fn by_default_an_action_shows_in_the_observation_one_step_later() {
 }
 
 #[test]
+fn the_reported_delay_is_how_many_observations_a_choice_stays_hidden_from() {
+    let gas = [1.0, 0.0, 0.0];
+    for action_delay in 0..=3 {
+        let same = vec![gas; 35];
+        let mut turned = same.clone();
+        turned[29] = [1.0, 0.0, 1.0];
+        let mut sim = env(Pipeline::Lidar, action_delay);
+        let (a, b) = (run(&mut sim, &same), run(&mut sim, &turned));
+        let lidar = |step: &Step| step.observation.floats[..77].to_vec();
+        // Step 29's choice: hidden from the observations of steps 29 … 29 + d − 1 (x₁ … x_d
+        // of a window from step 29), seen in the next.
+        let hidden = (29..35)
+            .take_while(|&k| lidar(&a[k]) == lidar(&b[k]))
+            .count();
+        let delays = a[29]
+            .info
+            .delays
+            .expect("the synthetic track knows its delay");
+        assert_eq!(
+            (hidden, delays.omega + delays.alpha),
+            (action_delay, action_delay),
+            "action_delay = {action_delay}: {delays:?}"
+        );
+    }
+}
+
+#[test]
 fn rewards_add_up_to_the_progress_along_the_path_and_the_finish() {
     let mut env = env(Pipeline::Lidar, 0);
     let pilot = Autopilot::new(env.world());

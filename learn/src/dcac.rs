@@ -20,7 +20,9 @@ use policy::InputShape;
 /// (a state further on that qualifies again does not count: that would leak a term past n).
 ///
 /// `omega`, `alpha`: `[B, K]`, the delays of x₁ … x_K. `ends`: `[B, K]`, 1 where the
-/// transition into xᵢ ended the episode. Returns n, `[B]`, int64 in 1 ..= K.
+/// transition into xᵢ ended the episode (or the trajectory breaks after it). Returns n, `[B]`,
+/// int64 in 0 ..= K; n ≥ 1 wherever the total delay ω₁ + α₁ ≥ 1, which
+/// [`Learning::remember`](crate::learning::Learning::remember) makes sure of.
 pub fn valid_length(omega: &Tensor, alpha: &Tensor, ends: &Tensor) -> Tensor {
     let k = omega.size()[1];
     let index = Tensor::arange_start(1, k + 1, (Kind::Int64, omega.device()));
@@ -31,7 +33,6 @@ pub fn valid_length(omega: &Tensor, alpha: &Tensor, ends: &Tensor) -> Tensor {
     (unseen * same_episode)
         .cumprod(1, Kind::Int64)
         .sum_dim_intlist(1, false, Kind::Int64)
-        .clamp_min(1)
 }
 
 /// The constants of the soft target: discount γ, reward scale s, entropy scale e.

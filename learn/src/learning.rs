@@ -6,16 +6,16 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use env::{EnvError, ObservationSpace};
+use env::{Delays, EnvError, ObservationSpace};
 use policy::{InputShape, POLICY_KEY, PolicyShape};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, CheckpointError, TensorFile};
-use crate::config::{LearnerConfig, TrainConfig};
+use crate::config::{Algorithm, ConfigError, LearnerConfig, TrainConfig};
 use crate::episode::Score;
 use crate::learner::{Learner, UpdateReport};
-use crate::memory::ReplayMemory;
+use crate::memory::{ReplayMemory, Transition};
 use crate::run_folder::{
     COUNTERS_KEY, LATEST_POLICY_FILE, LEARNER_FILE, LEARNER_KEY, MEMORY_FILE, UpdateStats,
 };
@@ -42,6 +42,8 @@ pub enum TrainError {
     Env(#[from] EnvError),
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
+    #[error(transparent)]
+    Config(#[from] ConfigError),
 }
 
 /// What every way of training shares, whatever feeds it: the learner, its replay memory, the
@@ -159,6 +161,36 @@ impl Learning {
 
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    /// Stores a step in the replay memory, once [`Learning::check_delays`] accepts it.
+    pub fn remember(&mut self, step: &Transition<'_>) -> Result<(), ConfigError> {
+        self.check_delays(step.delays)?;
+        self.memory.push(step);
+        Ok(())
+    }
+
+    /// RTAC and DCAC resample the actions that a window's later states cannot show yet, which
+    /// needs each step's delays and a total delay ω + α of at least one step: with none, x₁
+    /// already shows a₀, and its 1-step target would be biased.
+    pub fn check_delays(&self, delays: Option<Delays>) -> Result<(), ConfigError> {
+        let algorithm = self.learner.config().algorithm;
+        if algorithm == Algorithm::Sac {
+            return Ok(());
+        }
+        match delays {
+            Some(Delays { omega, alpha, .. }) if omega + alpha >= 1 => Ok(()),
+            Some(_) => Err(ConfigError(format!(
+                "{} needs a total delay of at least one step, and this world's next \
+                 observation already shows the action just chosen ([sim] action_delay = 0?): \
+                 use algorithm = \"sac\", or a delay of at least 1",
+                algorithm.name()
+            ))),
+            None => Err(ConfigError(format!(
+                "{} needs each step's delays, and this world does not report them",
+                algorithm.name()
+            ))),
+        }
     }
 
     /// Counts `steps` new env steps; once past `start_steps` with enough in memory, they owe

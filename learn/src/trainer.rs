@@ -147,7 +147,7 @@ impl<E: Env> Trainer<E> {
         mut on_update: impl FnMut(UpdateReport, &Counters),
         session: Instant,
         wall_before: f64,
-    ) -> Result<EpisodeReport, EnvError> {
+    ) -> Result<EpisodeReport, TrainError> {
         let learning = &mut self.learning;
         let episode = learning.counters.episodes;
         learning.counters.episodes += 1;
@@ -170,7 +170,7 @@ impl<E: Env> Trainer<E> {
                 learning.learner.act(&observation, false)
             };
             let step = self.env.step(&action)?;
-            learning.memory.push(&Transition {
+            learning.remember(&Transition {
                 observation: &observation,
                 action: &action,
                 reward: step.reward,
@@ -178,7 +178,7 @@ impl<E: Env> Trainer<E> {
                 terminal: step.terminated,
                 end: step.done(),
                 delays: step.info.delays,
-            });
+            })?;
             report.episode_return += step.reward;
             report.length += 1;
             report.lap_time = step.info.lap_time;

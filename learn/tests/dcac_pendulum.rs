@@ -1,10 +1,14 @@
 //! DCAC learns the pendulum swing-up under random delays (actions 1–3 steps late, observations
-//! 0–2 steps old), seeded, on CPU, within 10,000 environment steps.
+//! 0–2 steps old), seeded, on CPU, within 10,000 environment steps; and refuses to learn from
+//! steps without a delay.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::AtomicBool;
 
-use env::{DelayConfig, DelayLaw, DelayedEnv, Env, Pendulum};
+use env::{
+    ActionSpace, DelayConfig, DelayLaw, DelayedEnv, Env, EnvError, Info, Observation,
+    ObservationSpace, Pendulum, Step,
+};
 use learn::{Algorithm, LearnerConfig, TrainConfig, TrainEvent, Trainer, build_learner};
 use tch::Device;
 
@@ -75,4 +79,76 @@ fn dcac_swings_the_delayed_pendulum_up_within_10000_steps() {
         mean >= -300.0,
         "mean evaluation return {mean:.0} (random play ≈ {random:.0})"
     );
+}
+
+/// The delayed pendulum with the delays taken out of every step's info.
+struct WithoutDelays(DelayedEnv<Pendulum>);
+
+impl Env for WithoutDelays {
+    fn observation_space(&self) -> ObservationSpace {
+        self.0.observation_space()
+    }
+    fn action_space(&self) -> ActionSpace {
+        self.0.action_space()
+    }
+    fn reset(&mut self, seed: Option<u64>) -> Result<(Observation, Info), EnvError> {
+        self.0.reset(seed)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
+        let mut step = self.0.step(action)?;
+        step.info.delays = None;
+        Ok(step)
+    }
+}
+
+/// Why a DCAC run on `env` stops at its first step.
+fn refusal<E: Env>(env: E, eval_env: E) -> String {
+    let config = LearnerConfig {
+        algorithm: Algorithm::Dcac,
+        hidden: vec![8],
+        ..LearnerConfig::default()
+    };
+    let learner = build_learner(
+        &env.observation_space(),
+        env.action_space().dim,
+        config,
+        Device::Cpu,
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let training = TrainConfig {
+        steps: 100,
+        ..TrainConfig::default()
+    };
+    let mut trainer = Trainer::new(
+        env,
+        eval_env,
+        learner,
+        training,
+        0,
+        dir.path(),
+        BTreeMap::new(),
+    )
+    .unwrap();
+    let error = trainer.run(&AtomicBool::new(false), |_| {}).unwrap_err();
+    assert_eq!(trainer.memory().len(), 0, "nothing was stored");
+    error.to_string()
+}
+
+#[test]
+fn dcac_refuses_steps_without_a_delay_instead_of_training_on_a_biased_target() {
+    let unknown = refusal(WithoutDelays(delayed(1)), WithoutDelays(delayed(2)));
+    assert!(unknown.contains("does not report them"), "{unknown}");
+
+    // A synthetic track that applies each action before the next observation.
+    let sim = || {
+        let config = env::SimConfig {
+            track: "oval".into(),
+            action_delay: 0,
+            ..env::SimConfig::default()
+        };
+        env::SimEnv::new(&config, &Default::default(), 0).unwrap()
+    };
+    let zero = refusal(sim(), sim());
+    assert!(zero.contains("total delay of at least one step"), "{zero}");
 }

@@ -166,6 +166,17 @@ impl RemoteTrainer {
                 return;
             }
         };
+        let refused = runs
+            .iter()
+            .flat_map(|run| &run.steps)
+            .find_map(|step| self.learning.check_delays(step.delays).err());
+        if let Some(error) = refused {
+            on_event(TrainerEvent::Rejected {
+                worker: &batch.worker,
+                reason: error.to_string(),
+            });
+            return;
+        }
         let mut steps = 0;
         for run in &runs {
             run.push_into(self.learning.memory_mut());
