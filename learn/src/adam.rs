@@ -20,6 +20,8 @@ struct Slot {
 
 pub struct Adam {
     learning_rate: f64,
+    /// Gradients above this global L2 norm are scaled down to it.
+    max_grad_norm: Option<f64>,
     slots: Vec<Slot>,
     /// Steps taken, t in the bias corrections.
     steps: i64,
@@ -27,7 +29,7 @@ pub struct Adam {
 
 impl Adam {
     /// Optimises every trainable variable of `store`.
-    pub fn new(store: &nn::VarStore, learning_rate: f64) -> Self {
+    pub fn new(store: &nn::VarStore, learning_rate: f64, max_grad_norm: Option<f64>) -> Self {
         let mut named: Vec<(String, Tensor)> = store.variables().into_iter().collect();
         named.sort_by(|a, b| a.0.cmp(&b.0));
         let slots = named
@@ -42,6 +44,7 @@ impl Adam {
             .collect();
         Self {
             learning_rate,
+            max_grad_norm,
             slots,
             steps: 0,
         }
@@ -53,7 +56,10 @@ impl Adam {
     pub fn backward_step(&mut self, loss: &Tensor) {
         let parameters: Vec<&Tensor> = self.slots.iter().map(|slot| &slot.parameter).collect();
         let gradients = Tensor::run_backward(&[loss], &parameters, false, false);
-        self.step(&gradients);
+        match self.max_grad_norm {
+            Some(max_norm) => self.step(&clip_by_global_norm(gradients, max_norm)),
+            None => self.step(&gradients),
+        }
     }
 
     /// m ← β₁m + (1−β₁)g;  v ← β₂v + (1−β₂)g²;
@@ -129,6 +135,27 @@ impl Adam {
     }
 }
 
+/// g ← g · min(1, c / ‖g‖₂) with ‖g‖₂ the norm of all gradients together (Pascanu et al.
+/// 2013), computed on the device without a synchronisation.
+fn clip_by_global_norm(gradients: Vec<Tensor>, max_norm: f64) -> Vec<Tensor> {
+    tch::no_grad(|| {
+        let squares: Vec<Tensor> = gradients
+            .iter()
+            .filter(|g| g.defined())
+            .map(|g| g.square().sum(tch::Kind::Float))
+            .collect();
+        let Some(first) = squares.first() else {
+            return gradients;
+        };
+        let norm = Tensor::stack(&squares, 0).sum(first.kind()).sqrt();
+        let scale = ((norm + 1e-6).reciprocal() * max_norm).clamp_max(1.0);
+        gradients
+            .into_iter()
+            .map(|g| if g.defined() { g * &scale } else { g })
+            .collect()
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use tch::nn::OptimizerConfig;
@@ -151,7 +178,7 @@ mod tests {
         let loss = |w: &Tensor| inputs.matmul(w).sin().square().mean(Kind::Float);
         let (ours_store, ours_w) = problem();
         let (reference_store, reference_w) = problem();
-        let mut ours = Adam::new(&ours_store, 0.01);
+        let mut ours = Adam::new(&ours_store, 0.01, None);
         let mut reference = nn::Adam::default().build(&reference_store, 0.01).unwrap();
         for _ in 0..50 {
             ours.backward_step(&loss(&ours_w));
@@ -167,10 +194,10 @@ mod tests {
     fn state_round_trips() {
         let store = nn::VarStore::new(Device::Cpu);
         let w = store.root().var("w", &[4], nn::Init::Const(1.0));
-        let mut adam = Adam::new(&store, 0.1);
+        let mut adam = Adam::new(&store, 0.1, None);
         adam.backward_step(&w.square().sum(Kind::Float));
         let saved: HashMap<String, Tensor> = adam.state("adam.").into_iter().collect();
-        let mut fresh = Adam::new(&store, 0.1);
+        let mut fresh = Adam::new(&store, 0.1, None);
         fresh.load_state("adam.", &saved).unwrap();
         assert_eq!(fresh.steps, 1);
         assert_eq!(
@@ -178,5 +205,33 @@ mod tests {
             Vec::<f32>::try_from(&adam.slots[0].second_moment).unwrap()
         );
         assert!(fresh.load_state("other.", &saved).is_err());
+    }
+
+    #[test]
+    fn gradients_above_the_norm_are_scaled_to_it_and_the_others_kept() {
+        let values = |gradients: Vec<Tensor>| -> Vec<Vec<f32>> {
+            gradients
+                .iter()
+                .map(|g| Vec::<f32>::try_from(g).unwrap())
+                .collect()
+        };
+        // ‖(3, 4, 0)‖ = 5, one gradient undefined (a parameter the loss does not reach).
+        let gradients = || {
+            vec![
+                Tensor::from_slice(&[3.0f32, 4.0]),
+                Tensor::new(),
+                Tensor::from_slice(&[0.0f32]),
+            ]
+        };
+        let clipped = clip_by_global_norm(gradients(), 1.0);
+        assert!(!clipped[1].defined());
+        let clipped = values(vec![clipped[0].shallow_clone(), clipped[2].shallow_clone()]);
+        assert!((clipped[0][0] - 0.6).abs() < 1e-5 && (clipped[0][1] - 0.8).abs() < 1e-5);
+        assert_eq!(clipped[1], [0.0]);
+        let kept = clip_by_global_norm(gradients(), 10.0);
+        assert_eq!(
+            values(vec![kept[0].shallow_clone(), kept[2].shallow_clone()]),
+            [vec![3.0, 4.0], vec![0.0]]
+        );
     }
 }

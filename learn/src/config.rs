@@ -79,6 +79,16 @@ pub struct LearnerConfig {
     /// The CNN each network puts before its hidden layers for the image pipeline.
     pub cnn: CnnShape,
     pub batch_size: usize,
+    /// Layer normalisation (Ba et al. 2016) after each hidden layer of the critics, before
+    /// its ReLU: bounded features keep a critic's values from running away where a finish
+    /// bonus lifts its targets.
+    pub critic_layer_norm: bool,
+    /// Each gradient step's gradients are scaled down to this global L2 norm when above it.
+    pub max_grad_norm: Option<f64>,
+    /// The critics' loss is Huber's with this δ (in scaled reward units) instead of the
+    /// squared error: a TD error beyond δ pulls with a constant force, so a finish bonus the
+    /// lidar cannot see coming does not dominate the critics' gradient.
+    pub huber_delta: Option<f64>,
 }
 
 impl LearnerConfig {
@@ -94,6 +104,12 @@ impl LearnerConfig {
                 self.gamma, self.tau
             )));
         }
+        let not_positive = |value: Option<f64>| value.is_some_and(|v| v.is_nan() || v <= 0.0);
+        if not_positive(self.max_grad_norm) || not_positive(self.huber_delta) {
+            return Err(ConfigError(
+                "[learner] max_grad_norm and huber_delta must be positive".into(),
+            ));
+        }
         if self.alpha <= 0.0 || self.learning_rate <= 0.0 {
             return Err(ConfigError(
                 "[learner] alpha and learning_rate must be positive".into(),
@@ -108,6 +124,7 @@ impl LearnerConfig {
             input,
             hidden: self.hidden.clone(),
             cnn: self.cnn.clone(),
+            critic_layer_norm: self.critic_layer_norm,
         }
     }
 }
@@ -126,6 +143,9 @@ impl Default for LearnerConfig {
             hidden: vec![256, 256],
             cnn: CnnShape::default(),
             batch_size: 256,
+            critic_layer_norm: false,
+            max_grad_norm: None,
+            huber_delta: None,
         }
     }
 }
@@ -221,4 +241,6 @@ pub struct Architecture {
     pub input: InputShape,
     pub hidden: Vec<i64>,
     pub cnn: CnnShape,
+    /// Layer normalisation in the critics' hidden layers.
+    pub critic_layer_norm: bool,
 }

@@ -7,7 +7,7 @@ use crate::config::ConfigError;
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
-use super::learner::{BuildError, Learner, NetworkState, Networks, UpdateReport};
+use super::learner::{BuildError, Learner, NetworkState, Networks, UpdateReport, critic_loss};
 use super::memory::{ReplayMemory, Windows};
 use super::model::{ObservationBatch, VCritic};
 use crate::config::{Algorithm, LearnerConfig};
@@ -213,14 +213,16 @@ impl Dcac {
                 &n,
             )
         });
-        // J_V = Σ_j ½ E[(V_j(x₀) − v̂)²]
+        // J_V = Σ_j ½ E[(V_j(x₀) − v̂)²]   (Huber's loss with `huber_delta`)
         let critic_loss = nets
             .critics
             .iter()
             .map(|v| {
-                0.5 * (v.forward(&windows.first) - &value_target)
-                    .square()
-                    .mean(Kind::Float)
+                critic_loss(
+                    &v.forward(&windows.first),
+                    &value_target,
+                    self.config.huber_delta,
+                )
             })
             .reduce(|sum, loss| sum + loss)
             .expect("two critics");

@@ -87,7 +87,7 @@ impl Entropy {
             .root()
             .var("log_alpha", &[1], nn::Init::Const(config.alpha.ln()));
         Self {
-            optimizer: Adam::new(&store, config.learning_rate),
+            optimizer: Adam::new(&store, config.learning_rate, None),
             target: config
                 .learn_alpha
                 .then(|| config.target_entropy.unwrap_or(-(action_dim as f64))),
@@ -107,6 +107,15 @@ impl Entropy {
             let loss = -(&self.log_alpha * (log_prob.detach() + target)).mean(Kind::Float);
             self.optimizer.backward_step(&loss);
         }
+    }
+}
+
+/// A critic's regression loss: ½ E[(prediction − target)²], or E[Huber_δ(prediction − target)]
+/// (equal to it within δ, linear beyond).
+pub fn critic_loss(prediction: &Tensor, target: &Tensor, huber_delta: Option<f64>) -> Tensor {
+    match huber_delta {
+        None => 0.5 * (prediction - target).square().mean(Kind::Float),
+        Some(delta) => prediction.huber_loss(target, tch::Reduction::Mean, delta),
     }
 }
 
@@ -151,8 +160,8 @@ impl<C> Networks<C> {
         target_store.freeze();
         Ok(Self {
             device,
-            actor_optimizer: Adam::new(&actor_store, config.learning_rate),
-            critic_optimizer: Adam::new(&critic_store, config.learning_rate),
+            actor_optimizer: Adam::new(&actor_store, config.learning_rate, config.max_grad_norm),
+            critic_optimizer: Adam::new(&critic_store, config.learning_rate, config.max_grad_norm),
             entropy: Entropy::new(config, action_dim, device),
             actor_store,
             actor,
@@ -249,4 +258,23 @@ pub fn load_store(
         tch::no_grad(|| tensor.copy_(value));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_huber_critic_loss_is_the_squared_one_within_delta_and_linear_beyond() {
+        let prediction = Tensor::from_slice(&[0.0f32, 0.0]);
+        let loss = |target: [f32; 2], delta| {
+            critic_loss(&prediction, &Tensor::from_slice(&target), delta).double_value(&[])
+        };
+        // Errors 0.5 and 2: ½(0.25 + 4)/2 squared; within δ = 1 only the first is quadratic.
+        assert!((loss([0.5, 2.0], None) - 1.0625).abs() < 1e-6);
+        assert!((loss([0.5, 2.0], Some(1.0)) - (0.125 + 1.5) / 2.0).abs() < 1e-6);
+        // A finish bonus's error of 465 costs 465 − ½, not 108,112.
+        assert!((loss([465.0, 0.0], Some(1.0)) - 464.5 / 2.0).abs() < 1e-3);
+        assert_eq!(loss([0.5, 0.25], Some(1.0)), loss([0.5, 0.25], None));
+    }
 }

@@ -130,19 +130,31 @@ impl Encoder {
     }
 }
 
-/// The hidden layers `input → hidden…`, each followed by a ReLU, and their output width.
-fn hidden_layers(path: &nn::Path, input: i64, hidden: &[i64]) -> (nn::Sequential, i64) {
+/// The hidden layers `input → hidden…`, each followed by a ReLU (and preceded by a layer
+/// normalisation when `normalised`), and their output width.
+fn hidden_layers(
+    path: &nn::Path,
+    input: i64,
+    hidden: &[i64],
+    normalised: bool,
+) -> (nn::Sequential, i64) {
     let mut net = nn::seq();
     let mut width = input;
     for (k, &size) in hidden.iter().enumerate() {
-        net = net
-            .add(nn::linear(
-                path / format!("hidden{k}"),
-                width,
-                size,
+        net = net.add(nn::linear(
+            path / format!("hidden{k}"),
+            width,
+            size,
+            Default::default(),
+        ));
+        if normalised {
+            net = net.add(nn::layer_norm(
+                path / format!("norm{k}"),
+                vec![size],
                 Default::default(),
-            ))
-            .add_fn(|x| x.relu());
+            ));
+        }
+        net = net.add_fn(|x| x.relu());
         width = size;
     }
     (net, width)
@@ -158,9 +170,15 @@ struct Body {
 }
 
 impl Body {
-    fn new(path: &nn::Path, architecture: &Architecture, extra: i64) -> Self {
+    /// A critic's body (`critic`) has layer normalisation if the architecture asks for it.
+    fn new(path: &nn::Path, architecture: &Architecture, extra: i64, critic: bool) -> Self {
         let encoder = Encoder::new(&(path / "encoder"), &architecture.input, &architecture.cnn);
-        let (hidden, width) = hidden_layers(path, encoder.width + extra, &architecture.hidden);
+        let (hidden, width) = hidden_layers(
+            path,
+            encoder.width + extra,
+            &architecture.hidden,
+            critic && architecture.critic_layer_norm,
+        );
         Self {
             encoder,
             hidden,
@@ -189,7 +207,7 @@ pub struct Actor {
 
 impl Actor {
     pub fn new(path: &nn::Path, architecture: &Architecture, action: i64) -> Self {
-        let body = Body::new(&(path / "body"), architecture, 0);
+        let body = Body::new(&(path / "body"), architecture, 0, false);
         Self {
             input: architecture.input,
             mean: nn::linear(path / "mean", body.width, action, Default::default()),
@@ -252,7 +270,7 @@ pub struct QCritic {
 
 impl QCritic {
     pub fn new(path: &nn::Path, architecture: &Architecture, action: i64) -> Self {
-        let body = Body::new(path, architecture, action);
+        let body = Body::new(path, architecture, action, true);
         Self {
             out: nn::linear(path / "out", body.width, 1, Default::default()),
             body,
@@ -276,7 +294,7 @@ pub struct VCritic {
 
 impl VCritic {
     pub fn new(path: &nn::Path, architecture: &Architecture) -> Self {
-        let body = Body::new(path, architecture, 0);
+        let body = Body::new(path, architecture, 0, true);
         Self {
             out: nn::linear(path / "out", body.width, 1, Default::default()),
             body,

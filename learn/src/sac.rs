@@ -5,7 +5,7 @@
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
-use super::learner::{Learner, NetworkState, Networks, UpdateReport};
+use super::learner::{Learner, NetworkState, Networks, UpdateReport, critic_loss};
 use super::memory::{Batch, ReplayMemory};
 use super::model::{ObservationBatch, QCritic};
 use crate::config::LearnerConfig;
@@ -53,14 +53,16 @@ impl Sac {
             c.reward_scale * &batch.rewards
                 + c.gamma * (1.0 - &batch.terminals) * (next_q - &alpha * next_log_prob)
         });
-        // J_Q = Σ_j ½ E[(Q_j(s, a) − y)²]   (eq. 5)
+        // J_Q = Σ_j ½ E[(Q_j(s, a) − y)²]   (eq. 5; Huber's loss with `huber_delta`)
         let critic_loss = nets
             .critics
             .iter()
             .map(|q| {
-                0.5 * (q.forward(&batch.observations, &batch.actions) - &target)
-                    .square()
-                    .mean(Kind::Float)
+                critic_loss(
+                    &q.forward(&batch.observations, &batch.actions),
+                    &target,
+                    c.huber_delta,
+                )
             })
             .reduce(|sum, loss| sum + loss)
             .expect("two critics");

@@ -108,6 +108,8 @@ fn a_dcac_actor_acts_as_the_libtorch_actor() {
     let config = LearnerConfig {
         algorithm: Algorithm::Dcac,
         hidden: vec![64, 64],
+        // Normalised critics leave the actor, and so the policy file, as they are.
+        critic_layer_norm: true,
         ..LearnerConfig::default()
     };
     assert_same_actions(&space, config, 3);

@@ -1,0 +1,54 @@
+#!/usr/bin/env python3
+"""The stability table of runs: per run, when its first evaluation lap finished, the share of
+the evaluation laps after it that finished, the lowest share of any later evaluation, and the
+best policy's final laps (summary.json) against the limit lap.
+
+    python3 docs/experiments/stability_table.py runs/stability/*
+"""
+import json
+import sys
+from pathlib import Path
+
+LIMIT_LAP = {"classic": 45.66}
+
+
+def evaluations(run):
+    """{env_steps: [finished, ...]} of the run's evaluation episodes."""
+    laps = {}
+    for line in (run / "episodes.jsonl").read_text().splitlines():
+        episode = json.loads(line)
+        if episode["evaluation"]:
+            laps.setdefault(episode["env_steps"], []).append(episode["finished"])
+    return laps
+
+
+def row(run):
+    laps = evaluations(run)
+    first = next((steps for steps, done in sorted(laps.items()) if any(done)), None)
+    later = [done for steps, done in sorted(laps.items()) if first is not None and steps > first]
+    finished = sum(sum(done) for done in later)
+    total = sum(len(done) for done in later)
+    worst = min((sum(done) / len(done) for done in later), default=None)
+    summary_path = run / "summary.json"
+    final = "running"
+    if summary_path.exists():
+        summary = json.loads(summary_path.read_text())
+        final = json.dumps(summary)[:80]
+    return first, finished, total, worst, final
+
+
+def main():
+    print("| run | first finished evaluation (step) | later evaluation laps finished | worst later evaluation | final |")
+    print("|---|---|---|---|---|")
+    for name in sys.argv[1:]:
+        run = Path(name)
+        if not (run / "episodes.jsonl").exists():
+            continue
+        first, finished, total, worst, final = row(run)
+        share = f"{finished}/{total} ({100 * finished / total:.0f} %)" if total else "–"
+        worst = f"{100 * worst:.0f} %" if worst is not None else "–"
+        print(f"| {run.name} | {first or '–'} | {share} | {worst} | {final} |")
+
+
+if __name__ == "__main__":
+    main()
