@@ -9,9 +9,6 @@ import json
 import sys
 from pathlib import Path
 
-LIMIT_LAP = {"classic": 45.66}
-
-
 def evaluations(run):
     """{env_steps: [finished, ...]} of the run's evaluation episodes."""
     laps = {}
@@ -32,13 +29,14 @@ def row(run):
     summary_path = run / "summary.json"
     final = "running"
     if summary_path.exists():
-        summary = json.loads(summary_path.read_text())
-        final = json.dumps(summary)[:80]
+        s = json.loads(summary_path.read_text())
+        lap = f"{s['mean_lap_time']:.2f} s = {s['limit_ratio']:.3f} × limit" if s["finished"] else "–"
+        final = f"{s['finished']}/{s['laps']}, {lap}; first finish {s['first_finish_seconds'] / 60:.1f} min"
     return first, finished, total, worst, final
 
 
 def main():
-    print("| run | first finished evaluation (step) | later evaluation laps finished | worst later evaluation | final |")
+    print("| run | first finished evaluation (step) | later evaluation laps finished | worst later evaluation | saved policy's final laps |")
     print("|---|---|---|---|---|")
     for name in sys.argv[1:]:
         run = Path(name)
