@@ -29,6 +29,10 @@ pub struct PlotArgs {
     /// Where the PNGs go [default: the run folder; for a comparison, comparison.png here].
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Compare runs grouped by their folder's name without its `-seedN` (an ablation's
+    /// variants) instead of by algorithm.
+    #[arg(long)]
+    by_folder: bool,
 }
 
 const WIDTH: u32 = 1200;
@@ -48,7 +52,19 @@ pub fn run(args: PlotArgs) -> anyhow::Result<()> {
         plot_run(run, &out)
     } else {
         let out = args.out.unwrap_or_else(|| PathBuf::from("comparison.png"));
-        compare(&args.runs, &out)
+        compare(&args.runs, &out, args.by_folder)
+    }
+}
+
+/// A run folder's name without its `-seedN`: `runs/huber-seed2` → `huber`.
+fn variant_of(run: &Path) -> String {
+    let name = run.file_name().map_or_else(
+        || run.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    match name.rsplit_once("-seed") {
+        Some((variant, seed)) if seed.chars().all(|c| c.is_ascii_digit()) => variant.to_owned(),
+        _ => name,
     }
 }
 
@@ -262,10 +278,10 @@ fn save_panels(
 /// Each algorithm's evaluation curves (env step, mean return), one per run.
 type CurvesByAlgorithm = BTreeMap<String, Vec<Vec<(f64, f64)>>>;
 
-/// Evaluation returns of several runs, grouped by env (one panel each) and algorithm (one
-/// colour each): every run thin, the mean over a group's runs thick. Prints each group's final
-/// evaluation (the mean return of `summary.json`).
-fn compare(runs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
+/// Evaluation returns of several runs, grouped by env (one panel each) and algorithm — or,
+/// `by_folder`, variant — (one colour each): every run thin, the mean over a group's runs
+/// thick. Prints each group's last evaluation.
+fn compare(runs: &[PathBuf], out: &Path, by_folder: bool) -> anyhow::Result<()> {
     let mut groups: BTreeMap<String, CurvesByAlgorithm> = BTreeMap::new();
     let mut finals: BTreeMap<(String, String), Vec<f64>> = BTreeMap::new();
     let mut max_steps = 1.0f64;
@@ -284,7 +300,11 @@ fn compare(runs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
         } else {
             world
         };
-        let algorithm = format!("{:?}", config.learner.algorithm).to_uppercase();
+        let algorithm = if by_folder {
+            variant_of(run)
+        } else {
+            format!("{:?}", config.learner.algorithm).to_uppercase()
+        };
         // Mean of each evaluation's episodes, by env step.
         let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
         for e in episodes.iter().filter(|e| e.evaluation) {
@@ -368,7 +388,11 @@ fn compare(runs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
         .collect();
     save_panels(
         out,
-        "rtrl: DCAC and SAC under random delays",
+        if by_folder {
+            "rtrl: evaluation returns by variant"
+        } else {
+            "rtrl: evaluation returns by algorithm"
+        },
         &panels,
         (panels.len().max(1), 1),
         max_steps,
@@ -466,4 +490,24 @@ where
         .draw()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_variant_is_the_folder_name_without_its_seed() {
+        assert_eq!(
+            variant_of(Path::new("runs/stability/huber-seed12")),
+            "huber"
+        );
+        assert_eq!(
+            variant_of(Path::new("runs/layer-norm-seed1/")),
+            "layer-norm"
+        );
+        // Not a seed: the whole name.
+        assert_eq!(variant_of(Path::new("runs/sac-seedling")), "sac-seedling");
+        assert_eq!(variant_of(Path::new("runs/baseline")), "baseline");
+    }
 }
