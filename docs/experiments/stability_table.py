@@ -7,15 +7,20 @@ best policy's final laps (summary.json) against the limit lap.
 """
 import json
 import sys
+import tomllib
 from pathlib import Path
 
 def evaluations(run):
-    """{env_steps: [finished, ...]} of the run's evaluation episodes."""
+    """{env_steps: [finished, ...]} of the run's periodic evaluations (the final evaluation of
+    the saved policy, the last `final_eval_episodes` lines of a finished run, left out)."""
+    episodes = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
+    episodes = [e for e in episodes if e["evaluation"]]
+    if (run / "summary.json").exists():
+        config = tomllib.loads((run / "config.toml").read_text())
+        episodes = episodes[: -config.get("train", {}).get("final_eval_episodes", 10)]
     laps = {}
-    for line in (run / "episodes.jsonl").read_text().splitlines():
-        episode = json.loads(line)
-        if episode["evaluation"]:
-            laps.setdefault(episode["env_steps"], []).append(episode["finished"])
+    for episode in episodes:
+        laps.setdefault(episode["env_steps"], []).append(episode["finished"])
     return laps
 
 

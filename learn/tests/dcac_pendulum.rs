@@ -21,6 +21,24 @@ fn delayed(seed: u64) -> DelayedEnv<Pendulum> {
     DelayedEnv::new(Pendulum::new(200, seed), config, seed).unwrap()
 }
 
+/// A trainer of `config` on `env`, seed 1, its run folder in `dir`.
+fn trainer<E: Env>(
+    env: E,
+    eval_env: E,
+    config: LearnerConfig,
+    training: TrainConfig,
+    dir: &std::path::Path,
+) -> Trainer<E> {
+    let learner = build_learner(
+        &env.observation_space(),
+        env.action_space().dim,
+        config,
+        Device::Cpu,
+    )
+    .unwrap();
+    Trainer::new(env, eval_env, learner, training, 1, dir, BTreeMap::new()).unwrap()
+}
+
 #[test]
 fn dcac_swings_the_delayed_pendulum_up_within_10000_steps() {
     tch::manual_seed(1);
@@ -35,13 +53,6 @@ fn dcac_swings_the_delayed_pendulum_up_within_10000_steps() {
         batch_size: 128,
         ..LearnerConfig::default()
     };
-    let learner = build_learner(
-        &env.observation_space(),
-        env.action_space().dim,
-        config,
-        Device::Cpu,
-    )
-    .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let training = TrainConfig {
         steps: 10_000,
@@ -49,16 +60,7 @@ fn dcac_swings_the_delayed_pendulum_up_within_10000_steps() {
         eval_every: 1_000_000,
         ..TrainConfig::default()
     };
-    let mut trainer = Trainer::new(
-        env,
-        delayed(2),
-        learner,
-        training,
-        1,
-        dir.path(),
-        BTreeMap::new(),
-    )
-    .unwrap();
+    let mut trainer = trainer(env, delayed(2), config, training, dir.path());
     let mut first = Vec::new();
     trainer
         .run(&AtomicBool::new(false), |event| {
@@ -108,28 +110,12 @@ fn refusal<E: Env>(env: E, eval_env: E) -> String {
         hidden: vec![8],
         ..LearnerConfig::default()
     };
-    let learner = build_learner(
-        &env.observation_space(),
-        env.action_space().dim,
-        config,
-        Device::Cpu,
-    )
-    .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let training = TrainConfig {
         steps: 100,
         ..TrainConfig::default()
     };
-    let mut trainer = Trainer::new(
-        env,
-        eval_env,
-        learner,
-        training,
-        0,
-        dir.path(),
-        BTreeMap::new(),
-    )
-    .unwrap();
+    let mut trainer = trainer(env, eval_env, config, training, dir.path());
     let error = trainer.run(&AtomicBool::new(false), |_| {}).unwrap_err();
     assert_eq!(trainer.memory().len(), 0, "nothing was stored");
     error.to_string()
