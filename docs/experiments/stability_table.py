@@ -36,7 +36,9 @@ def row(run):
     if summary_path.exists():
         s = json.loads(summary_path.read_text())
         lap = f"{s['mean_lap_time']:.2f} s = {s['limit_ratio']:.3f} × limit" if s["finished"] else "–"
-        final = f"{s['finished']}/{s['laps']}, {lap}; first finish {s['first_finish_seconds'] / 60:.1f} min"
+        first_finish = s["first_finish_seconds"]
+        first_finish = f"{first_finish / 60:.1f} min" if first_finish is not None else "none"
+        final = f"{s['finished']}/{s['laps']}, {lap}; first training finish {first_finish}"
     return first, finished, total, worst, final
 
 
