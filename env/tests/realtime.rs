@@ -432,3 +432,26 @@ fn a_late_call_does_not_age_the_observation_it_returns() {
         "ω exact in {exact} of {steps} steps"
     );
 }
+
+#[test]
+fn the_report_counts_the_steps_of_every_episode_and_no_period_across_a_reset() {
+    let _one = one_at_a_time();
+    let (interface, _log) = scripted();
+    let config = RealTimeConfig {
+        ep_max_length: 4,
+        ..RealTimeConfig::default().at_rate(100.0)
+    };
+    let mut env = RealTimeEnv::new(interface, config).unwrap();
+    for _ in 0..3 {
+        env.reset(None).unwrap();
+        for k in 0..4 {
+            env.step(&[k as f32]).unwrap();
+        }
+    }
+    assert_eq!(env.benchmarks().report().steps, 12);
+    assert_eq!(
+        env.benchmarks().time_step.count(),
+        9,
+        "3 periods per episode"
+    );
+}

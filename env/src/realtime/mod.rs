@@ -250,6 +250,7 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
     fn record(&mut self, newest: Option<&Newest>, running: Running) {
         let continuous = self.continuous();
         let b = &mut self.benchmarks;
+        b.steps += 1;
         if let Some(previous) = self.previous_start {
             b.time_step.push((running.started - previous).as_secs_f64());
         }

@@ -73,6 +73,8 @@ const JITTER_WINDOW: usize = 10_000;
 /// Every timing of the loop, in seconds.
 #[derive(Clone, Debug, Default)]
 pub struct Benchmarks {
+    /// Steps of every episode.
+    pub steps: u64,
     /// From one step's start (action sent) to the next.
     pub time_step: RunningStats,
     /// How long `step` blocked.
@@ -111,7 +113,7 @@ impl Benchmarks {
     /// The figures a person reads, in milliseconds.
     pub fn report(&self) -> LoopReport {
         let ms = |seconds: f64| seconds * 1e3;
-        let steps = self.time_step.count() + 1;
+        let steps = self.steps;
         LoopReport {
             steps,
             mean_period_ms: ms(self.time_step.mean()),
@@ -121,7 +123,7 @@ impl Benchmarks {
             observation_age_p50_ms: ms(self.observation_age(0.5)),
             observation_age_p99_ms: ms(self.observation_age(0.99)),
             timeouts: self.timeouts,
-            timeouts_per_1000: self.timeouts as f64 * 1000.0 / steps as f64,
+            timeouts_per_1000: self.timeouts as f64 * 1000.0 / steps.max(1) as f64,
             uncovered_delays: self.uncovered_delays,
             omega_counts: self.omega_counts.clone(),
             observe_ms: ms(self.observe.mean()),
