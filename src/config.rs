@@ -173,6 +173,23 @@ mod tests {
     }
 
     #[test]
+    fn every_config_under_docs_parses() {
+        let docs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs");
+        let mut parsed = 0;
+        for folder in ["configs", "experiments"] {
+            for entry in std::fs::read_dir(docs.join(folder)).unwrap() {
+                let path = entry.unwrap().path();
+                if path.extension().is_some_and(|e| e == "toml") {
+                    let text = std::fs::read_to_string(&path).unwrap();
+                    Config::parse(&text).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+                    parsed += 1;
+                }
+            }
+        }
+        assert!(parsed > 10, "{parsed} configs");
+    }
+
+    #[test]
     fn unknown_key_is_named_with_its_line() {
         let err = Config::parse("seed = 1\nsed = 2\n").unwrap_err();
         let text = format!("{err:#}");

@@ -38,6 +38,25 @@ impl Action {
     pub fn braking(self) -> f32 {
         self.brake.max(0.0)
     }
+
+    /// What the game gets of this action through the keyboard: gas and brake fully pressed
+    /// while above 0, full lock right past 0.5 and left past −0.5, straight between — the keys
+    /// the keyboard controller holds.
+    pub fn through_keyboard(self) -> Self {
+        let pressed = |x: f32| if x > 0.0 { 1.0 } else { 0.0 };
+        let steer = if self.steer > 0.5 {
+            1.0
+        } else if self.steer < -0.5 {
+            -1.0
+        } else {
+            0.0
+        };
+        Self {
+            gas: pressed(self.gas),
+            brake: pressed(self.brake),
+            steer,
+        }
+    }
 }
 
 #[cfg(test)]
@@ -50,5 +69,13 @@ mod tests {
         assert_eq!(action.to_array(), [1.0, 0.0, -1.0]);
         assert_eq!(Action::from_array([-0.5, 0.25, 0.1]).throttle(), 0.0);
         assert_eq!(Action::from_array([-0.5, 0.25, 0.1]).braking(), 0.25);
+    }
+
+    #[test]
+    fn through_the_keyboard_every_control_is_full_or_nothing() {
+        let keys = |a: [f32; 3]| Action::from_array(a).through_keyboard().to_array();
+        assert_eq!(keys([0.3, -0.2, 0.49]), [1.0, 0.0, 0.0]);
+        assert_eq!(keys([0.0, 0.01, -0.51]), [0.0, 1.0, -1.0]);
+        assert_eq!(keys([-1.0, 1.0, 0.6]), [0.0, 1.0, 1.0]);
     }
 }

@@ -25,7 +25,7 @@ pub use realtime::{
 };
 pub use recorded_drive::{DriveSummary, RecordError, record_autopilot};
 pub use scripted::{ScriptedLog, ScriptedWorld};
-pub use sim::{SimConfig, SimEnv};
+pub use sim::{Controls, SimConfig, SimEnv};
 
 /// Episode seeds lie below this: seeds from it up are free for evaluations.
 pub const EPISODE_SEEDS: u64 = 1 << 40;

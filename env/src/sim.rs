@@ -37,6 +37,8 @@ pub struct SimConfig {
     /// Steps from choosing an action to the world applying it (1: as in the live loop, where a
     /// step's observation is captured before its action is chosen).
     pub action_delay: usize,
+    /// How the world takes the actions: as a gamepad gives them, or as the keyboard does.
+    pub controls: Controls,
     /// Largest sideways offset of a seeded start, metres.
     pub start_lateral: f64,
     /// Largest heading error of a seeded start, degrees.
@@ -53,9 +55,33 @@ impl Default for SimConfig {
             width: 256,
             height: 128,
             action_delay: 1,
+            controls: Controls::Analog,
             start_lateral: 0.0,
             start_heading: 0.0,
             ep_max_length: 2000,
+        }
+    }
+}
+
+/// How the synthetic world takes actions.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Controls {
+    /// Proportional gas, brake and steering, as a gamepad's triggers and stick give them.
+    #[default]
+    Analog,
+    /// Full gas, brake and lock or none, as the keyboard controller gives them
+    /// ([`Action::through_keyboard`]): train with these a policy that will drive a game
+    /// through the keyboard.
+    Keyboard,
+}
+
+impl Controls {
+    /// What the world gets of a chosen action.
+    fn apply(self, action: Action) -> Action {
+        match self {
+            Controls::Analog => action,
+            Controls::Keyboard => action.through_keyboard(),
         }
     }
 }
@@ -83,6 +109,7 @@ pub struct SimEnv {
     queue: VecDeque<Action>,
     timing: RealTimeConfig,
     action_delay: usize,
+    controls: Controls,
     ep_max_length: usize,
     steps: usize,
     over: bool,
@@ -120,6 +147,7 @@ impl SimEnv {
             queue: VecDeque::with_capacity(config.action_delay + 2),
             timing: settings.timing.clone(),
             action_delay: config.action_delay,
+            controls: config.controls,
             ep_max_length: config.ep_max_length,
             steps: 0,
             over: true,
@@ -224,7 +252,7 @@ impl Env for SimEnv {
             return Err(EnvError::EpisodeOver);
         }
         let chosen = Action::new(action[0], action[1], action[2]);
-        self.queue.push_back(chosen);
+        self.queue.push_back(self.controls.apply(chosen));
         // As in the live loop: the rest of the previous step under its action, then this
         // step's action (chosen `action_delay` steps ago) until the capture.
         let previous = self

@@ -2,7 +2,7 @@
 //! are the progress along the track's demonstration, determinism.
 
 use env::sim::RacingSettings;
-use env::{Env, Pipeline, SimConfig, SimEnv, Step};
+use env::{Controls, Env, Pipeline, SimConfig, SimEnv, Step};
 use reward::EpisodeEnd;
 use tracks::Autopilot;
 
@@ -153,4 +153,33 @@ fn the_same_seed_gives_the_same_episode_and_episodes_are_truncated() {
     assert_eq!(steps.iter().filter(|&&t| t).count(), 1);
     assert!(steps[19]);
     assert!(short.step(&[1.0, 0.0, 0.0]).is_err());
+}
+
+/// Where the car is after 40 steps of `action` (from [`run`]'s start), under `controls`.
+fn position_after(controls: Controls, action: [f32; 3]) -> [f64; 3] {
+    let config = SimConfig {
+        controls,
+        ..SimConfig::default()
+    };
+    let mut env = SimEnv::new(&config, &RacingSettings::default(), 0).unwrap();
+    let steps = run(&mut env, &[action; 40]);
+    steps.last().unwrap().info.position.unwrap()
+}
+
+#[test]
+fn keyboard_controls_drive_as_the_keys_the_keyboard_controller_would_hold() {
+    use env::Controls::{Analog, Keyboard};
+    // Half gas and a little right steer: through the keyboard, full gas and straight on.
+    assert_eq!(
+        position_after(Keyboard, [0.5, -1.0, 0.3]),
+        position_after(Keyboard, [1.0, 0.0, 0.0])
+    );
+    assert_eq!(
+        position_after(Keyboard, [0.2, -0.5, 0.6]),
+        position_after(Analog, [1.0, 0.0, 1.0])
+    );
+    assert_ne!(
+        position_after(Analog, [0.5, -1.0, 0.3]),
+        position_after(Analog, [1.0, 0.0, 0.0])
+    );
 }

@@ -49,7 +49,9 @@ pub fn rtrl_that_trains(config: &std::path::Path, args: &[&str]) -> Output {
 }
 
 /// The config of an SAC policy trained in the synthetic env on the oval until it laps
-/// (small networks; the budget is what this takes with seed 1 on this project's machines).
+/// (small networks; the budget is what this takes with seed 1 on this project's machines),
+/// made to drive the `rtrl sim` window: through the keyboard's full-or-nothing controls, at
+/// the window's frame size (trained analog at 256×128 it finished 6 of 14 live laps; so, 8 of 8).
 pub const OVAL_TRAINING: &str = "seed = 1
 [learner]
 hidden = [64, 64]
@@ -62,6 +64,10 @@ eval_episodes = 1
 checkpoint_every = 4000
 final_eval_episodes = 1
 report_every = 1000
+[sim]
+controls = \"keyboard\"
+width = 958
+height = 488
 ";
 
 pub fn text(bytes: &[u8]) -> String {
