@@ -9,7 +9,7 @@ use reward::Telemetry;
 use reward::telemetry::FRAME_BYTES;
 
 mod common;
-use common::{Running, focus_sim_window, start_sim, take_display, xdotool};
+use common::{Running, Spawned, focus_sim_window, start_sim, take_display, xdotool};
 
 /// A raw connection to the sim's telemetry, reads timing out after 5 s.
 fn telemetry_stream(address: &str) -> TcpStream {
@@ -516,5 +516,42 @@ fn ctrl_c_on_rtrl_keys_lets_every_key_go() {
         (after.gas, after.steer),
         (0.0, 0.0),
         "after Ctrl-C: {after:?}"
+    );
+}
+
+#[test]
+fn a_key_a_killed_process_left_held_is_let_go_by_the_next_controller() {
+    use control::{KeyboardConfig, KeyboardController};
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
+    focus_sim_window();
+    let mut stream = telemetry_stream(&address);
+    let mut keys = Spawned::start(&["keys", "--action", "1,0,-1", "--seconds", "30"]);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while newest_frame(&mut stream).gas != 1.0 {
+        assert!(
+            Instant::now() < deadline,
+            "the keys never reached the window"
+        );
+    }
+    // SIGKILL: nothing of rtrl runs, and the X server keeps its XTEST keys held.
+    keys.kill();
+    std::thread::sleep(Duration::from_millis(300));
+    let stuck = newest_frame(&mut stream);
+    assert_eq!(
+        (stuck.gas, stuck.steer),
+        (1.0, -1.0),
+        "still held: {stuck:?}"
+    );
+
+    let _keyboard = KeyboardController::new(&KeyboardConfig::default()).unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let released = newest_frame(&mut stream);
+    assert_eq!(
+        (released.gas, released.steer),
+        (0.0, 0.0),
+        "a new controller starts with its keys up: {released:?}"
     );
 }

@@ -185,11 +185,12 @@ impl Keys {
 
     /// Which of gas, brake, left, right an action holds.
     fn held(action: Action) -> [bool; 4] {
+        let keys = action.through_keyboard();
         [
-            action.gas > 0.0,
-            action.brake > 0.0,
-            action.steer < -0.5,
-            action.steer > 0.5,
+            keys.gas > 0.0,
+            keys.brake > 0.0,
+            keys.steer < 0.0,
+            keys.steer > 0.0,
         ]
     }
 }
@@ -204,8 +205,11 @@ pub struct KeyboardController {
 }
 
 impl KeyboardController {
+    /// A controller that starts with every key it drives released: a process killed with keys
+    /// held (SIGKILL, a crash) cannot let them go, and on X11 XTEST keys outlive their client,
+    /// held and auto-repeating.
     pub fn new(config: &KeyboardConfig) -> Result<Self, ControlError> {
-        Ok(Self {
+        let mut controller = Self {
             sender: KeySender::new()?,
             keys: Keys::of(config.layout),
             respawn_key: match config.respawn {
@@ -214,7 +218,23 @@ impl KeyboardController {
             },
             hold: Duration::from_millis(config.hold_ms),
             held: [false; 4],
-        })
+        };
+        controller.release_every_key()?;
+        Ok(controller)
+    }
+
+    /// Sends a release of every key rtrl presses, held or not as far as we know; tries them all
+    /// and returns the first error.
+    fn release_every_key(&mut self) -> Result<(), ControlError> {
+        self.held = [false; 4];
+        let mut first = Ok(());
+        for key in self.keys.0.into_iter().chain([self.respawn_key]) {
+            let released = self.sender.send(key, false);
+            if first.is_ok() {
+                first = released;
+            }
+        }
+        first
     }
 
     /// Which of gas, brake, left, right are held now.
@@ -249,10 +269,8 @@ impl Controller for KeyboardController {
 
 impl Drop for KeyboardController {
     fn drop(&mut self) {
-        // Every driving key, held or not as far as we know: a stuck key is the worst outcome.
-        for key in self.keys.0 {
-            let _ = self.sender.send(key, false);
-        }
+        // Every key, even after a failed release: a stuck key is the worst outcome.
+        let _ = self.release_every_key();
     }
 }
 
