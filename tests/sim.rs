@@ -9,7 +9,7 @@ use reward::Telemetry;
 use reward::telemetry::FRAME_BYTES;
 
 mod common;
-use common::{Running, Spawned, focus_sim_window, start_sim, take_display, xdotool};
+use common::{Running, focus_sim_window, start_sim, take_display, xdotool};
 
 /// A raw connection to the sim's telemetry, reads timing out after 5 s.
 fn telemetry_stream(address: &str) -> TcpStream {
@@ -482,12 +482,10 @@ fn keyboard_controller_drives_the_sim_and_releases_every_key_on_drop_and_panic()
     );
 }
 
-#[test]
-fn ctrl_c_on_rtrl_keys_lets_every_key_go() {
-    let Some(_display) = take_display() else {
-        return;
-    };
-    let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
+/// The focused oval window (256×128), its telemetry, and `rtrl keys` holding gas and left,
+/// once the window shows them held.
+fn oval_window_with_rtrl_keys_holding_gas_and_left() -> (Running, TcpStream, Running) {
+    let (sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
     focus_sim_window();
     let mut stream = telemetry_stream(&address);
     let keys = Command::new(env!("CARGO_BIN_EXE_rtrl"))
@@ -495,7 +493,7 @@ fn ctrl_c_on_rtrl_keys_lets_every_key_go() {
         .stdout(Stdio::null())
         .spawn()
         .expect("start rtrl keys");
-    let mut keys = Running(keys);
+    let keys = Running(keys);
     let deadline = Instant::now() + Duration::from_secs(10);
     while newest_frame(&mut stream).gas != 1.0 {
         assert!(
@@ -503,6 +501,15 @@ fn ctrl_c_on_rtrl_keys_lets_every_key_go() {
             "the keys never reached the window"
         );
     }
+    (sim, stream, keys)
+}
+
+#[test]
+fn ctrl_c_on_rtrl_keys_lets_every_key_go() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, mut stream, mut keys) = oval_window_with_rtrl_keys_holding_gas_and_left();
     let interrupted = Command::new("kill")
         .args(["-INT", &keys.0.id().to_string()])
         .status()
@@ -525,19 +532,10 @@ fn a_key_a_killed_process_left_held_is_let_go_by_the_next_controller() {
     let Some(_display) = take_display() else {
         return;
     };
-    let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
-    focus_sim_window();
-    let mut stream = telemetry_stream(&address);
-    let mut keys = Spawned::start(&["keys", "--action", "1,0,-1", "--seconds", "30"]);
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while newest_frame(&mut stream).gas != 1.0 {
-        assert!(
-            Instant::now() < deadline,
-            "the keys never reached the window"
-        );
-    }
+    let (_sim, mut stream, mut keys) = oval_window_with_rtrl_keys_holding_gas_and_left();
     // SIGKILL: nothing of rtrl runs, and the X server keeps its XTEST keys held.
-    keys.kill();
+    keys.0.kill().unwrap();
+    keys.0.wait().unwrap();
     std::thread::sleep(Duration::from_millis(300));
     let stuck = newest_frame(&mut stream);
     assert_eq!(
