@@ -147,11 +147,12 @@ fn newest_frame(stream: &mut TcpStream) -> Telemetry {
 }
 
 #[test]
-fn window_reads_the_arrow_keys_and_backspace_respawns() {
+fn window_reads_the_arrow_keys_and_a_backspace_tap_within_one_frame_respawns() {
     let Some(_display) = take_display() else {
         return;
     };
-    let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128"]);
+    // 5 frames a second: a frame as slow as the window's under a loaded Wine.
+    let (_sim, address) = start_sim(&["--track", "oval", "--size", "256x128", "--fps", "5"]);
     focus_sim_window();
     let mut stream = telemetry_stream(&address);
     assert_eq!(
@@ -160,18 +161,17 @@ fn window_reads_the_arrow_keys_and_backspace_respawns() {
         "stands still without keys"
     );
     xdotool(&["keydown", "Up"]);
-    std::thread::sleep(Duration::from_millis(800));
+    std::thread::sleep(Duration::from_millis(1000));
     let driving = newest_frame(&mut stream);
     xdotool(&["keyup", "Up"]);
     assert!(
         driving.speed > 15.0 && driving.gas == 1.0,
         "Up is the gas: {driving:?}"
     );
-    // Held for a few game frames, as a person presses it (a tap within one frame is unseen).
+    // Pressed and released within one frame (a few ms): the game still sees the press.
     xdotool(&["keydown", "BackSpace"]);
-    std::thread::sleep(Duration::from_millis(100));
     xdotool(&["keyup", "BackSpace"]);
-    std::thread::sleep(Duration::from_millis(200));
+    std::thread::sleep(Duration::from_millis(500));
     let respawned = newest_frame(&mut stream);
     assert_eq!(
         (respawned.speed, respawned.distance),

@@ -321,7 +321,7 @@ swap = \"immediate\"
         "--name",
         "windows",
     ]));
-    let status = trainer.wait(Duration::from_secs(240));
+    let status = trainer.wait_fed_by(&mut worker, Duration::from_secs(240));
     assert!(status.success(), "{:#?}", trainer.lines());
     worker.kill();
     let weights = worker.wait_for("weights v", Duration::from_secs(1));

@@ -295,23 +295,34 @@ impl LiveRacing {
     fn wait_for_start(&self, since: Instant) -> Result<(), EnvError> {
         let deadline = since + self.telemetry_timeout;
         let mut sequence = self.telemetry.latest().map_or(0, |r| r.sequence);
+        let mut last_seen: Option<Received> = None;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            let received = self
-                .telemetry
-                .wait_newer(sequence, left)
-                .map_err(|e| match e {
-                    TelemetryError::Silent { .. } => EnvError::Setup(format!(
-                        "the car did not respawn within {:.0} s (is the game window focused?): {e}",
+            let received = match self.telemetry.wait_newer(sequence, left) {
+                Ok(received) => received,
+                Err(e @ TelemetryError::Silent { .. }) => {
+                    let seen = match last_seen {
+                        Some(r) => format!(
+                            "the car is {:.1} m along at {:.1} km/h in the newest frame ({:.1} s old)",
+                            r.telemetry.distance,
+                            r.telemetry.speed,
+                            r.age().as_secs_f64()
+                        ),
+                        None => e.to_string(),
+                    };
+                    return Err(EnvError::Setup(format!(
+                        "the car did not respawn within {:.0} s (is the game window focused?): {seen}",
                         self.telemetry_timeout.as_secs_f64()
-                    )),
-                    other => other.into(),
-                })?;
+                    )));
+                }
+                Err(other) => return Err(other.into()),
+            };
             sequence = received.sequence;
             let t = received.telemetry;
             if received.received_at > since && t.distance < 1.0 && t.speed.abs() < 1.0 {
                 return Ok(());
             }
+            last_seen = Some(received);
         }
     }
 

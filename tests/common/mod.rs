@@ -225,12 +225,39 @@ impl Spawned {
 
     /// Waits for the exit, up to `timeout` (then kills it and fails).
     pub fn wait(&mut self, timeout: Duration) -> std::process::ExitStatus {
+        self.wait_unless_exited(None, timeout)
+    }
+
+    /// Waits for the exit like [`Self::wait`], failing at once if `feeder` (what this process
+    /// waits on, e.g. the worker of a trainer) exits first.
+    pub fn wait_fed_by(
+        &mut self,
+        feeder: &mut Spawned,
+        timeout: Duration,
+    ) -> std::process::ExitStatus {
+        self.wait_unless_exited(Some(feeder), timeout)
+    }
+
+    fn wait_unless_exited(
+        &mut self,
+        mut feeder: Option<&mut Spawned>,
+        timeout: Duration,
+    ) -> std::process::ExitStatus {
         let deadline = Instant::now() + timeout;
         loop {
             if let Some(status) = self.process.0.try_wait().expect("wait") {
                 // Let the reader thread take the last lines.
                 std::thread::sleep(Duration::from_millis(100));
                 return status;
+            }
+            if let Some(status) = feeder
+                .as_mut()
+                .and_then(|f| f.process.0.try_wait().expect("wait"))
+            {
+                panic!(
+                    "what feeds it exited first ({status}; its stderr is above): {:#?}",
+                    self.lines()
+                );
             }
             assert!(
                 Instant::now() < deadline,

@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use control::Action;
-use minifb::{Key, Window, WindowOptions};
+use minifb::{InputCallback, Key, Window, WindowOptions};
 
 use crate::autopilot::Autopilot;
 use crate::car::CarParams;
@@ -83,6 +83,7 @@ pub fn run(
     on_ready: impl FnOnce(std::net::SocketAddr),
 ) -> Result<GameReport, GameError> {
     let server = TelemetryServer::bind(&options.telemetry_address)?;
+    let respawn_pressed = Arc::new(AtomicBool::new(false));
     let mut window = if options.headless {
         None
     } else {
@@ -94,6 +95,7 @@ pub fn run(
         )
         .map_err(|e| GameError::Window(e.to_string()))?;
         window.set_target_fps(0);
+        window.set_input_callback(Box::new(RespawnPresses(respawn_pressed.clone())));
         Some(window)
     };
     on_ready(server.address());
@@ -127,12 +129,14 @@ pub fn run(
                 if !window.is_open() || window.is_key_down(Key::Escape) {
                     break;
                 }
-                let respawn = window.is_key_down(Key::Delete) || window.is_key_down(Key::Backspace);
-                if respawn && !respawn_held {
+                // A press since the last frame counts even if released already: a tap shorter
+                // than a frame (a slow frame under load) still respawns, as in the game.
+                let pressed = respawn_pressed.swap(false, Ordering::Relaxed);
+                if pressed && !respawn_held {
                     world.reset();
                     report.respawns += 1;
                 }
-                respawn_held = respawn;
+                respawn_held = RESPAWN_KEYS.iter().any(|&key| window.is_key_down(key));
                 keyboard_action(window)
             }
             (None, None) => Action::default(),
@@ -180,6 +184,22 @@ pub fn run(
         }
     }
     Ok(report)
+}
+
+/// Delete or Backspace respawns.
+const RESPAWN_KEYS: [Key; 2] = [Key::Delete, Key::Backspace];
+
+/// Latches every press of a respawn key as the window's events arrive, between frames.
+struct RespawnPresses(Arc<AtomicBool>);
+
+impl InputCallback for RespawnPresses {
+    fn add_char(&mut self, _: u32) {}
+
+    fn set_key_state(&mut self, key: Key, down: bool) {
+        if down && RESPAWN_KEYS.contains(&key) {
+            self.0.store(true, Ordering::Relaxed);
+        }
+    }
 }
 
 /// Arrow keys or WASD: gas, brake, left, right (full deflection, like a keyboard in the game).
