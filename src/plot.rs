@@ -26,7 +26,8 @@ pub struct PlotArgs {
     /// (evaluation returns per algorithm, each seed thin, the mean thick).
     #[arg(required = true)]
     runs: Vec<PathBuf>,
-    /// Where the PNGs go [default: the run folder; for a comparison, comparison.png here].
+    /// Where the PNGs go [default: the run folder; for a comparison, comparison.png here]. A
+    /// comparison's `--out` is a `.png` file or a folder (then FOLDER/comparison.png).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Compare runs grouped by their folder's name without its `-seedN` (an ablation's
@@ -51,8 +52,28 @@ pub fn run(args: PlotArgs) -> anyhow::Result<()> {
         let out = args.out.clone().unwrap_or_else(|| run.clone());
         plot_run(run, &out)
     } else {
-        let out = args.out.unwrap_or_else(|| PathBuf::from("comparison.png"));
+        let out = comparison_file(args.out)?;
         compare(&args.runs, &out, args.by_folder)
+    }
+}
+
+/// The PNG a comparison writes: `--out` itself when it names a `.png`, else
+/// `--out`/comparison.png (a folder, made if missing); comparison.png here by default.
+fn comparison_file(out: Option<PathBuf>) -> anyhow::Result<PathBuf> {
+    const NAME: &str = "comparison.png";
+    let Some(out) = out else {
+        return Ok(PathBuf::from(NAME));
+    };
+    match out.extension() {
+        Some(extension) if extension.eq_ignore_ascii_case("png") => Ok(out),
+        None => {
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            Ok(out.join(NAME))
+        }
+        Some(_) => anyhow::bail!(
+            "--out {}: a comparison is written as a .png file (or into a folder)",
+            out.display()
+        ),
     }
 }
 
@@ -495,6 +516,25 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_comparison_goes_to_the_png_named_or_into_the_folder_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let png = dir.path().join("ablation.png");
+        assert_eq!(comparison_file(Some(png.clone())).unwrap(), png);
+        let folder = dir.path().join("plots");
+        assert_eq!(
+            comparison_file(Some(folder.clone())).unwrap(),
+            folder.join("comparison.png")
+        );
+        assert!(folder.is_dir());
+        let wrong = comparison_file(Some(dir.path().join("curves.txt"))).unwrap_err();
+        assert!(wrong.to_string().contains("as a .png file"), "{wrong}");
+        assert_eq!(
+            comparison_file(None).unwrap(),
+            PathBuf::from("comparison.png")
+        );
+    }
 
     #[test]
     fn a_variant_is_the_folder_name_without_its_seed() {
