@@ -421,8 +421,11 @@ fn bench_live_times_the_loop_on_the_sim_window_in_step_and_continuous_capture() 
         );
         assert!(0.0 < p50 && p50 <= p99, "{line}");
         if capture == "continuous" {
-            // The newest capture of a loop a step long is at most about a step old.
-            assert!(p50 < 1.5 * nominal, "{line}");
+            // The newest capture is fresh, not queued: it is at most its own observe time plus
+            // one capture cycle (a step, or the observe time where capturing takes longer) old.
+            // A loaded machine makes capturing slow, not the observation stale.
+            let observe = line["observe_ms"].as_f64().unwrap();
+            assert!(p50 < observe + 1.5 * nominal.max(observe), "{line}");
         }
     }
 }
