@@ -36,14 +36,19 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
         ..LearnerConfig::default()
     };
     let cnn_updates = (updates / 100).max(3);
-    for (name, algorithm, space, updates) in [
-        ("sac", Algorithm::Sac, lidar, updates),
-        ("dcac", Algorithm::Dcac, delayed, updates),
-        ("sac-cnn", Algorithm::Sac, images, cnn_updates),
+    // REDQ: SAC with an ensemble of 10 critics, each target the minimum of a random pair.
+    let (twin, redq) = ((2, 2), (10, 2));
+    for (name, algorithm, space, updates, (critics, target_critics)) in [
+        ("sac", Algorithm::Sac, lidar.clone(), updates, twin),
+        ("redq", Algorithm::Sac, lidar, updates, redq),
+        ("dcac", Algorithm::Dcac, delayed, updates, twin),
+        ("sac-cnn", Algorithm::Sac, images, cnn_updates, twin),
     ] {
         tch::manual_seed(config.seed as i64);
         let learner_config = LearnerConfig {
             algorithm,
+            critics,
+            target_critics,
             ..base.clone()
         };
         let (batch, hidden) = (learner_config.batch_size, learner_config.hidden.clone());
@@ -88,7 +93,7 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
             println!(
                 "{}",
                 json!({"learn": name, "observation": space.to_string(), "action": ACTION,
-                       "window": window, "batch": batch, "hidden": hidden,
+                       "window": window, "batch": batch, "hidden": hidden, "critics": critics,
                        "device": format!("{device:?}"), "updates": updates,
                        "updates_per_second": per_second, "sample_us": sample_us,
                        "act_us": act_us, "policy_act_us": policy_act_us,
@@ -96,10 +101,10 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
             );
         } else {
             println!(
-                "{name} update ({space} → {hidden:?}, batch {batch}, window {window}) on \
-                 {device:?}: {per_second:.1} updates/s; sampling a batch {sample_us:.0} µs; \
-                 acting {act_us:.0} µs (libtorch), {policy_act_us:.0} µs (policy); memory {} bytes a \
-                 step",
+                "{name} update ({space} → {hidden:?}, {critics} critics, batch {batch}, window \
+                 {window}) on {device:?}: {per_second:.1} updates/s; sampling a batch \
+                 {sample_us:.0} µs; acting {act_us:.0} µs (libtorch), {policy_act_us:.0} µs \
+                 (policy); memory {} bytes a step",
                 memory.memory_bytes() / MEMORY_STEPS
             );
         }

@@ -241,6 +241,17 @@ mod tests {
     }
 
     #[test]
+    fn a_target_subset_larger_than_the_ensemble_is_refused() {
+        let err = Config::parse("[learner]\ncritics = 10\ntarget_critics = 11\n").unwrap_err();
+        assert!(
+            format!("{err:#}").contains("target_critics = 11 must lie in 1 … critics = 10"),
+            "{err:#}"
+        );
+        let redq = Config::parse("[learner]\ncritics = 10\ntarget_critics = 2\n").unwrap();
+        assert_eq!((redq.learner.critics, redq.learner.target_critics), (10, 2));
+    }
+
+    #[test]
     fn bad_device_says_what_is_allowed() {
         let err = Config::parse("device = \"gpu\"").unwrap_err();
         assert!(

@@ -89,6 +89,12 @@ pub struct LearnerConfig {
     /// squared error: a TD error beyond δ pulls with a constant force, so a finish bonus the
     /// lidar cannot see coming does not dominate the critics' gradient.
     pub huber_delta: Option<f64>,
+    /// N, the critics learned side by side (2: SAC's and DCAC's twins; 10: REDQ's ensemble).
+    pub critics: usize,
+    /// M ≤ N, the critics each target takes its minimum over: all N, or — REDQ (Chen et al.
+    /// 2021) — a random M of them drawn anew each update, while the actor then climbs the
+    /// ensemble's mean instead of its minimum.
+    pub target_critics: usize,
 }
 
 impl LearnerConfig {
@@ -109,6 +115,12 @@ impl LearnerConfig {
             return Err(ConfigError(
                 "[learner] max_grad_norm and huber_delta must be positive".into(),
             ));
+        }
+        if !(1..=self.critics).contains(&self.target_critics) {
+            return Err(ConfigError(format!(
+                "[learner] target_critics = {} must lie in 1 … critics = {}",
+                self.target_critics, self.critics
+            )));
         }
         if self.alpha <= 0.0 || self.learning_rate <= 0.0 {
             return Err(ConfigError(
@@ -146,6 +158,8 @@ impl Default for LearnerConfig {
             critic_layer_norm: false,
             max_grad_norm: None,
             huber_delta: None,
+            critics: 2,
+            target_critics: 2,
         }
     }
 }

@@ -7,7 +7,9 @@ use crate::config::ConfigError;
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
-use super::learner::{BuildError, Learner, NetworkState, Networks, UpdateReport, critic_loss};
+use super::learner::{
+    BuildError, Learner, NetworkState, Networks, UpdateReport, ensemble_loss, minimum,
+};
 use super::memory::{ReplayMemory, Windows};
 use super::model::{ObservationBatch, VCritic};
 use crate::config::{Algorithm, LearnerConfig};
@@ -118,8 +120,8 @@ impl BufferLayout {
     }
 }
 
-/// RTAC and DCAC: twin state-value critics learned from windows of K steps whose buffered
-/// actions are resampled with the current policy.
+/// RTAC and DCAC: twin state-value critics (or REDQ's ensemble of N) learned from windows of K
+/// steps whose buffered actions are resampled with the current policy.
 pub struct Dcac {
     config: LearnerConfig,
     nets: Networks<VCritic>,
@@ -185,14 +187,17 @@ impl Dcac {
         (states, Tensor::stack(&log_probs, 1))
     }
 
-    fn min_v(critics: &[VCritic; 2], states: &ObservationBatch) -> Tensor {
-        critics[0]
-            .forward(states)
-            .minimum(&critics[1].forward(states))
+    /// Vⱼ(x) of each of `critics`.
+    fn estimates<'a>(
+        critics: impl IntoIterator<Item = &'a VCritic>,
+        states: &ObservationBatch,
+    ) -> Vec<Tensor> {
+        critics.into_iter().map(|v| v.forward(states)).collect()
     }
 
-    /// One gradient step of the critics, the actor and α, then the targets' Polyak step.
-    pub fn update_on(&mut self, windows: &Windows) -> UpdateReport {
+    /// One gradient step of the critics, the actor and α, then the targets' Polyak step;
+    /// `rng` draws REDQ's target subset.
+    pub fn update_on(&mut self, windows: &Windows, rng: &mut ChaCha8Rng) -> UpdateReport {
         let alpha = self.nets.entropy.alpha();
         let target = SoftTarget {
             gamma: self.config.gamma,
@@ -202,9 +207,10 @@ impl Dcac {
         let (states, log_probs) = self.resample(windows);
         let n = valid_length(&windows.omega, &windows.alpha, &windows.ends);
         let nets = &mut self.nets;
-        // v̂ (Def. 13) with the target critics, outside the graph.
+        // v̂ (Def. 13) with the minimum of the target critics (REDQ: of a random M of the N),
+        // outside the graph.
         let value_target = tch::no_grad(|| {
-            let next_values = Self::min_v(&nets.targets, &states.detach());
+            let next_values = minimum(Self::estimates(nets.target_subset(rng), &states.detach()));
             target.value(
                 &windows.rewards,
                 &log_probs.detach(),
@@ -214,23 +220,14 @@ impl Dcac {
             )
         });
         // J_V = Σ_j ½ E[(V_j(x₀) − v̂)²]   (Huber's loss with `huber_delta`)
-        let critic_loss = nets
-            .critics
-            .iter()
-            .map(|v| {
-                critic_loss(
-                    &v.forward(&windows.first),
-                    &value_target,
-                    self.config.huber_delta,
-                )
-            })
-            .reduce(|sum, loss| sum + loss)
-            .expect("two critics");
+        let predictions = nets.critics.iter().map(|v| v.forward(&windows.first));
+        let critic_loss = ensemble_loss(predictions, &value_target, self.config.huber_delta);
         nets.critic_optimizer.backward_step(&critic_loss);
 
         // J_π = −E[v̂] with the live critics: the same n-step sum, its gradient flowing through
-        // the resampled actions (their log-probabilities and the buffers of x*ᵢ).
-        let live_values = Self::min_v(&nets.critics, &states);
+        // the resampled actions (their log-probabilities and the buffers of x*ᵢ); the live
+        // critics' minimum (REDQ: their mean).
+        let live_values = nets.actor_estimate(Self::estimates(&nets.critics, &states));
         let actor_loss = -target
             .value(
                 &windows.rewards,
@@ -265,7 +262,7 @@ impl Learner for Dcac {
     fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport {
         let windows =
             memory.sample_windows(self.config.batch_size, self.window, rng, self.nets.device);
-        self.update_on(&windows)
+        self.update_on(&windows, rng)
     }
 
     fn networks(&self) -> &dyn NetworkState {

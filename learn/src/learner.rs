@@ -1,6 +1,7 @@
 //! What SAC, RTAC and DCAC share: their config, the `Learner` interface the training loop
 //! drives, and the parts every one of them has — a tanh-Gaussian actor, twin critics with
-//! Polyak-averaged targets, an entropy coefficient, their Adam optimisers and checkpoint state.
+//! Polyak-averaged targets (a pair, or REDQ's ensemble), an entropy coefficient, their Adam
+//! optimisers and checkpoint state.
 
 use std::collections::HashMap;
 
@@ -110,6 +111,26 @@ impl Entropy {
     }
 }
 
+/// minᵢ of the critics' estimates.
+pub fn minimum(estimates: Vec<Tensor>) -> Tensor {
+    estimates
+        .into_iter()
+        .reduce(|low, estimate| low.minimum(&estimate))
+        .expect("at least one critic")
+}
+
+/// Σⱼ of the critics' regression losses against one target.
+pub fn ensemble_loss(
+    predictions: impl Iterator<Item = Tensor>,
+    target: &Tensor,
+    huber_delta: Option<f64>,
+) -> Tensor {
+    predictions
+        .map(|prediction| critic_loss(&prediction, target, huber_delta))
+        .reduce(|sum, loss| sum + loss)
+        .expect("at least one critic")
+}
+
 /// A critic's regression loss: ½ E[(prediction − target)²], or E[Huber_δ(prediction − target)]
 /// (equal to it within δ, linear beyond).
 pub fn critic_loss(prediction: &Tensor, target: &Tensor, huber_delta: Option<f64>) -> Tensor {
@@ -119,17 +140,19 @@ pub fn critic_loss(prediction: &Tensor, target: &Tensor, huber_delta: Option<f64
     }
 }
 
-/// An actor, twin critics of type `C` with their targets, and α, with their optimisers.
+/// An actor, N critics of type `C` with their targets, and α, with their optimisers.
 pub struct Networks<C> {
     pub device: Device,
     actor_store: nn::VarStore,
     pub actor: Actor,
     pub actor_optimizer: Adam,
     critic_store: nn::VarStore,
-    pub critics: [C; 2],
+    pub critics: Vec<C>,
     pub critic_optimizer: Adam,
     target_store: nn::VarStore,
-    pub targets: [C; 2],
+    pub targets: Vec<C>,
+    /// M: how many target critics each target takes its minimum over.
+    target_critics: usize,
     pub entropy: Entropy,
 }
 
@@ -148,14 +171,16 @@ impl<C> Networks<C> {
             architecture,
             action_dim as i64,
         );
-        let twin = |store: &nn::VarStore| {
+        let ensemble = |store: &nn::VarStore| {
             let root = store.root() / "critic";
-            [critic(&(&root / "q1")), critic(&(&root / "q2"))]
+            (1..=config.critics)
+                .map(|i| critic(&(&root / format!("q{i}"))))
+                .collect::<Vec<_>>()
         };
         let critic_store = nn::VarStore::new(device);
-        let critics = twin(&critic_store);
+        let critics = ensemble(&critic_store);
         let mut target_store = nn::VarStore::new(device);
-        let targets = twin(&target_store);
+        let targets = ensemble(&target_store);
         target_store.copy(&critic_store)?;
         target_store.freeze();
         Ok(Self {
@@ -169,7 +194,32 @@ impl<C> Networks<C> {
             critics,
             target_store,
             targets,
+            target_critics: config.target_critics,
         })
+    }
+
+    /// The target critics the next target takes its minimum over: all of them, or REDQ's
+    /// random subset M of the N, drawn anew each update (Chen et al. 2021, Alg. 1 line 5).
+    pub fn target_subset(&self, rng: &mut ChaCha8Rng) -> Vec<&C> {
+        let ensemble = self.targets.len();
+        if self.target_critics == ensemble {
+            return self.targets.iter().collect();
+        }
+        rand::seq::index::sample(rng, ensemble, self.target_critics)
+            .into_iter()
+            .map(|i| &self.targets[i])
+            .collect()
+    }
+
+    /// The critics' estimate the actor climbs: their minimum where every target takes all of
+    /// them (SAC's clipped double Q), the ensemble's mean where targets take a random subset
+    /// (REDQ, Alg. 1 line 10: (1/N) Σᵢ Q_φᵢ).
+    pub fn actor_estimate(&self, estimates: Vec<Tensor>) -> Tensor {
+        if self.target_critics == self.critics.len() {
+            minimum(estimates)
+        } else {
+            Tensor::stack(&estimates, 0).mean_dim(0, false, Kind::Float)
+        }
     }
 
     /// θ̄ ← τθ + (1 − τ)θ̄
@@ -263,6 +313,69 @@ pub fn load_store(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use policy::InputShape;
+    use rand::SeedableRng;
+    use std::cell::Cell;
+    use std::collections::BTreeSet;
+
+    /// Networks whose "critics" are their numbers: critics 0 … N−1, targets N … 2N−1.
+    fn numbered(critics: usize, target_critics: usize) -> Networks<usize> {
+        let config = LearnerConfig {
+            hidden: vec![8],
+            critics,
+            target_critics,
+            ..LearnerConfig::default()
+        };
+        let next = Cell::new(0);
+        let architecture = config.architecture(InputShape::floats(3));
+        Networks::new(&architecture, 1, &config, Device::Cpu, |_| {
+            next.replace(next.get() + 1)
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn redq_targets_take_a_fresh_random_pair_of_the_ensemble_and_a_twin_always_both() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let redq = numbered(10, 2);
+        let mut drawn = BTreeSet::new();
+        let mut pairs = BTreeSet::new();
+        for _ in 0..200 {
+            let pair: Vec<usize> = redq.target_subset(&mut rng).into_iter().copied().collect();
+            assert_eq!(pair.len(), 2);
+            assert_ne!(pair[0], pair[1], "two distinct critics");
+            assert!(
+                pair.iter().all(|i| (10..20).contains(i)),
+                "targets: {pair:?}"
+            );
+            drawn.extend(pair.iter().copied());
+            pairs.insert((pair[0].min(pair[1]), pair[0].max(pair[1])));
+        }
+        assert_eq!(drawn.len(), 10, "every target critic takes part");
+        assert!(pairs.len() > 30, "{} of 45 pairs in 200 draws", pairs.len());
+        // A twin's target takes both, and draws nothing: seeded SAC runs stay as they were.
+        let twin = numbered(2, 2);
+        let before = rng.clone();
+        let both: Vec<usize> = twin.target_subset(&mut rng).into_iter().copied().collect();
+        assert_eq!(both, [2, 3]);
+        assert_eq!(rng, before);
+    }
+
+    #[test]
+    fn the_actor_climbs_a_twins_minimum_and_an_ensembles_mean() {
+        let estimates = || {
+            vec![
+                Tensor::from_slice(&[1.0f32, 6.0]),
+                Tensor::from_slice(&[3.0f32, 2.0]),
+                Tensor::from_slice(&[5.0f32, 1.0]),
+            ]
+        };
+        let values = |networks: Networks<usize>| {
+            Vec::<f32>::try_from(networks.actor_estimate(estimates())).unwrap()
+        };
+        assert_eq!(values(numbered(3, 3)), [1.0, 1.0]);
+        assert_eq!(values(numbered(3, 2)), [3.0, 3.0]);
+    }
 
     #[test]
     fn the_huber_critic_loss_is_the_squared_one_within_delta_and_linear_beyond() {

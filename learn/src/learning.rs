@@ -102,11 +102,18 @@ impl Learning {
         let file = TensorFile::read(&self.dir.join(LEARNER_FILE))?;
         let saved: LearnerConfig = parse_json(&file, LEARNER_KEY)?;
         let ours = self.learner.config();
-        if (saved.algorithm, &saved.hidden) != (ours.algorithm, &ours.hidden) {
+        let shape = |c: &LearnerConfig| (c.algorithm, c.hidden.clone(), c.critics);
+        if shape(&saved) != shape(ours) {
             return Err(file
                 .mismatch(format!(
-                    "it holds {:?} networks with hidden layers {:?}, this config {:?} with {:?}",
-                    saved.algorithm, saved.hidden, ours.algorithm, ours.hidden
+                    "it holds {:?} networks with hidden layers {:?} and {} critics, this config \
+                     {:?} with {:?} and {}",
+                    saved.algorithm,
+                    saved.hidden,
+                    saved.critics,
+                    ours.algorithm,
+                    ours.hidden,
+                    ours.critics
                 ))
                 .into());
         }

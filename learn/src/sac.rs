@@ -1,11 +1,13 @@
 //! Soft Actor-Critic (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications"):
 //! twin Q critics with Polyak-averaged targets, a tanh-Gaussian actor, and a fixed or learned
-//! entropy coefficient α.
+//! entropy coefficient α. With `[learner] critics = N > target_critics = M` it is REDQ (Chen et
+//! al. 2021, "Randomized Ensembled Double Q-Learning"): N critics, each target the minimum of a
+//! random M of them, the actor climbing their mean.
 
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
-use super::learner::{Learner, NetworkState, Networks, UpdateReport, critic_loss};
+use super::learner::{Learner, NetworkState, Networks, UpdateReport, ensemble_loss, minimum};
 use super::memory::{Batch, ReplayMemory};
 use super::model::{ObservationBatch, QCritic};
 use crate::config::LearnerConfig;
@@ -34,43 +36,49 @@ impl Sac {
         self.nets.device
     }
 
-    /// min_j Q_j(s, a) of a pair of critics.
-    fn min_q(critics: &[QCritic; 2], observation: &ObservationBatch, action: &Tensor) -> Tensor {
-        critics[0]
-            .forward(observation, action)
-            .minimum(&critics[1].forward(observation, action))
+    /// Qⱼ(s, a) of each of `critics`.
+    fn estimates<'a>(
+        critics: impl IntoIterator<Item = &'a QCritic>,
+        observation: &ObservationBatch,
+        action: &Tensor,
+    ) -> Vec<Tensor> {
+        critics
+            .into_iter()
+            .map(|q| q.forward(observation, action))
+            .collect()
     }
 
-    /// One gradient step of the critics, the actor and α, then the targets' Polyak step.
-    pub fn update_on(&mut self, batch: &Batch) -> UpdateReport {
+    /// One gradient step of the critics, the actor and α, then the targets' Polyak step;
+    /// `rng` draws REDQ's target subset.
+    pub fn update_on(&mut self, batch: &Batch, rng: &mut ChaCha8Rng) -> UpdateReport {
         let nets = &mut self.nets;
         let alpha = nets.entropy.alpha();
         let c = &self.config;
-        // y = s·r + γ(1 − d)(min_j Q̄_j(s′, a′) − α log π(a′|s′)), a′ ~ π(·|s′)   (eq. 3, 5)
+        // y = s·r + γ(1 − d)(min_{j∈M} Q̄_j(s′, a′) − α log π(a′|s′)), a′ ~ π(·|s′)
+        // (eq. 3, 5; REDQ Alg. 1 line 7: M a random subset of the N targets)
         let target = tch::no_grad(|| {
             let (next_action, next_log_prob) = nets.actor.sample(&batch.next_observations);
-            let next_q = Self::min_q(&nets.targets, &batch.next_observations, &next_action);
+            let targets = nets.target_subset(rng);
+            let next_q = minimum(Self::estimates(
+                targets,
+                &batch.next_observations,
+                &next_action,
+            ));
             c.reward_scale * &batch.rewards
                 + c.gamma * (1.0 - &batch.terminals) * (next_q - &alpha * next_log_prob)
         });
         // J_Q = Σ_j ½ E[(Q_j(s, a) − y)²]   (eq. 5; Huber's loss with `huber_delta`)
-        let critic_loss = nets
+        let predictions = nets
             .critics
             .iter()
-            .map(|q| {
-                critic_loss(
-                    &q.forward(&batch.observations, &batch.actions),
-                    &target,
-                    c.huber_delta,
-                )
-            })
-            .reduce(|sum, loss| sum + loss)
-            .expect("two critics");
+            .map(|q| q.forward(&batch.observations, &batch.actions));
+        let critic_loss = ensemble_loss(predictions, &target, c.huber_delta);
         nets.critic_optimizer.backward_step(&critic_loss);
 
-        // J_π = E[α log π(ã|s) − min_j Q_j(s, ã)], ã ~ π(·|s) reparameterised   (eq. 7)
+        // J_π = E[α log π(ã|s) − min_j Q_j(s, ã)], ã ~ π(·|s) reparameterised   (eq. 7;
+        // REDQ: the mean of the N critics instead of the minimum)
         let (action, log_prob) = nets.actor.sample(&batch.observations);
-        let q = Self::min_q(&nets.critics, &batch.observations, &action);
+        let q = nets.actor_estimate(Self::estimates(&nets.critics, &batch.observations, &action));
         let actor_loss = (&alpha * &log_prob - q).mean(Kind::Float);
         nets.actor_optimizer.backward_step(&actor_loss);
         nets.entropy.update(&log_prob);
@@ -95,7 +103,7 @@ impl Learner for Sac {
 
     fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport {
         let batch = memory.sample(self.config.batch_size, rng, self.device());
-        self.update_on(&batch)
+        self.update_on(&batch, rng)
     }
 
     fn networks(&self) -> &dyn NetworkState {

@@ -1,5 +1,6 @@
-//! SAC on the pendulum: it learns the swing-up within 20,000 seeded steps on CPU, and a run
-//! resumed from a checkpoint continues exactly as the uninterrupted run.
+//! SAC on the pendulum: it learns the swing-up within 20,000 seeded steps on CPU (REDQ's
+//! ensemble within 8,000), and a run resumed from a checkpoint continues exactly as the
+//! uninterrupted run.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -17,18 +18,22 @@ use tch::{Device, Tensor};
 /// libtorch's random generator is one per process: the tests take turns.
 static TORCH_RNG: Mutex<()> = Mutex::new(());
 
-/// Fresh, seeded networks.
-fn sac(hidden: Vec<i64>) -> Box<dyn Learner> {
-    tch::manual_seed(7);
-    let env = Pendulum::new(200, 0);
-    let config = LearnerConfig {
+/// The pendulum's learner settings with these hidden layers.
+fn pendulum_config(hidden: Vec<i64>) -> LearnerConfig {
+    LearnerConfig {
         learning_rate: 1e-3,
         reward_scale: 1.0,
         alpha: 0.2,
         learn_alpha: true,
         hidden,
         ..LearnerConfig::default()
-    };
+    }
+}
+
+/// Fresh, seeded networks.
+fn sac(config: LearnerConfig) -> Box<dyn Learner> {
+    tch::manual_seed(7);
+    let env = Pendulum::new(200, 0);
     Box::new(
         Sac::new(
             InputShape::from(&env.observation_space()),
@@ -40,11 +45,11 @@ fn sac(hidden: Vec<i64>) -> Box<dyn Learner> {
     )
 }
 
-fn trainer(dir: &Path, hidden: Vec<i64>, config: &TrainConfig) -> Trainer<Pendulum> {
+fn trainer(dir: &Path, learner: LearnerConfig, config: &TrainConfig) -> Trainer<Pendulum> {
     Trainer::new(
         Pendulum::new(200, 1),
         Pendulum::new(200, 2),
-        sac(hidden),
+        sac(learner),
         config.clone(),
         1,
         dir,
@@ -53,17 +58,17 @@ fn trainer(dir: &Path, hidden: Vec<i64>, config: &TrainConfig) -> Trainer<Pendul
     .unwrap()
 }
 
-#[test]
-fn sac_swings_the_pendulum_up_within_20000_steps() {
+/// Trains `learner` for `steps` and asserts that the saved policy swings the pendulum up.
+fn swings_up(learner: LearnerConfig, steps: usize) {
     let _turn = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let config = TrainConfig {
-        steps: 20_000,
+        steps,
         start_steps: 1_000,
         eval_every: 1_000_000,
         ..TrainConfig::default()
     };
-    let mut trainer = trainer(dir.path(), vec![64, 64], &config);
+    let mut trainer = trainer(dir.path(), learner, &config);
     let mut returns = Vec::new();
     trainer
         .run(&AtomicBool::new(false), |event| {
@@ -72,7 +77,7 @@ fn sac_swings_the_pendulum_up_within_20000_steps() {
             }
         })
         .unwrap();
-    assert_eq!(returns.len(), 100, "200-step episodes");
+    assert_eq!(returns.len(), steps / 200, "200-step episodes");
     // The saved policy, loaded on its own without libtorch, drives the evaluation.
     let file = PolicyFile::read(&dir.path().join(POLICY_FILE)).unwrap();
     assert_eq!(file.metadata("note").unwrap(), "test");
@@ -95,6 +100,23 @@ fn sac_swings_the_pendulum_up_within_20000_steps() {
     );
 }
 
+#[test]
+fn sac_swings_the_pendulum_up_within_20000_steps() {
+    swings_up(pendulum_config(vec![64, 64]), 20_000);
+}
+
+/// REDQ's ensemble (5 critics here, to keep the test short), each target the minimum of a
+/// random pair.
+#[test]
+fn redq_swings_the_pendulum_up_within_8000_steps() {
+    let redq = LearnerConfig {
+        critics: 5,
+        target_critics: 2,
+        ..pendulum_config(vec![64, 64])
+    };
+    swings_up(redq, 8_000);
+}
+
 fn state(trainer: &Trainer<Pendulum>) -> HashMap<String, Tensor> {
     trainer.learner().state().into_iter().collect()
 }
@@ -110,17 +132,25 @@ fn a_resumed_run_makes_exactly_the_updates_of_the_uninterrupted_one() {
         ..TrainConfig::default()
     };
     let straight = tempfile::tempdir().unwrap();
-    let mut whole = trainer(straight.path(), vec![32, 32], &config(600));
+    let mut whole = trainer(straight.path(), pendulum_config(vec![32, 32]), &config(600));
     whole.run(&AtomicBool::new(false), |_| {}).unwrap();
 
     let interrupted = tempfile::tempdir().unwrap();
-    let mut first = trainer(interrupted.path(), vec![32, 32], &config(400));
+    let mut first = trainer(
+        interrupted.path(),
+        pendulum_config(vec![32, 32]),
+        &config(400),
+    );
     first.run(&AtomicBool::new(false), |_| {}).unwrap();
     assert_eq!(first.counters().env_steps, 400);
     drop(first);
-    let mut resumed = trainer(interrupted.path(), vec![32, 32], &config(600))
-        .resume()
-        .unwrap();
+    let mut resumed = trainer(
+        interrupted.path(),
+        pendulum_config(vec![32, 32]),
+        &config(600),
+    )
+    .resume()
+    .unwrap();
     assert_eq!(resumed.counters().updates, 300);
     resumed.run(&AtomicBool::new(false), |_| {}).unwrap();
 
@@ -132,13 +162,29 @@ fn a_resumed_run_makes_exactly_the_updates_of_the_uninterrupted_one() {
     }
 
     // Another network shape, and a damaged file, are refused with the reason.
-    let wrong = trainer(interrupted.path(), vec![16], &config(600)).resume();
+    let wrong = trainer(interrupted.path(), pendulum_config(vec![16]), &config(600)).resume();
     let message = wrong.err().unwrap().to_string();
     assert!(message.contains("hidden layers [32, 32]"), "{message}");
+    let ensemble = LearnerConfig {
+        critics: 10,
+        target_critics: 2,
+        ..pendulum_config(vec![32, 32])
+    };
+    let wrong = trainer(interrupted.path(), ensemble, &config(600)).resume();
+    let message = wrong.err().unwrap().to_string();
+    assert!(
+        message.contains("and 2 critics, this config Sac with [32, 32] and 10"),
+        "{message}"
+    );
     let learner = interrupted.path().join("checkpoint/learner.safetensors");
     let bytes = std::fs::read(&learner).unwrap();
     std::fs::write(&learner, &bytes[..bytes.len() - 100]).unwrap();
-    let corrupt = trainer(interrupted.path(), vec![32, 32], &config(600)).resume();
+    let corrupt = trainer(
+        interrupted.path(),
+        pendulum_config(vec![32, 32]),
+        &config(600),
+    )
+    .resume();
     let message = corrupt.err().unwrap().to_string();
     assert!(message.contains("truncated or corrupt"), "{message}");
 }
