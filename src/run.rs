@@ -2,12 +2,13 @@
 //! libtorch) on the synthetic track or the live game, and prints its laps.
 
 use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
 
 use anyhow::Context;
 use clap::Args;
 use env::{Env, LiveProfile, LiveRacing, RealTimeEnv};
 use learn::run_folder::{CONFIG_KEY, POLICY_FILE};
-use learn::{EpisodeReport, Evaluation, LapSummary, evaluate};
+use learn::{EpisodeReport, Evaluation, LapSummary, evaluate_until};
 use policy::{Policy, PolicyFile};
 
 use crate::config::Config;
@@ -52,17 +53,26 @@ pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
     if let Some(profile) = args.profile {
         live.profile = profile;
     }
-    let (reports, live_loop) = if args.live {
+    // Ctrl-C and SIGTERM end the lap being driven: the env is dropped at once, and with it
+    // every key it held.
+    let stop = crate::stop::stop_flag()?;
+    let (driven, live_loop) = if args.live {
         let racing = config.racing();
         let interface = LiveRacing::connect(&live, &racing, &local.keyboard)?;
         let mut env = RealTimeEnv::new(interface, racing.timing.clone())?;
-        let laps = drive(&mut env, &file.policy, args.episodes)?;
-        (laps, Some(env.benchmarks().report()))
+        let driven = drive(&mut env, &file.policy, args.episodes, stop)?;
+        (driven, Some(env.benchmarks().report()))
     } else {
         let mut env = config.evaluation().make_env(config.seed)?;
-        (drive(&mut env, &file.policy, args.episodes)?, None)
+        (drive(&mut env, &file.policy, args.episodes, stop)?, None)
     };
-    let reports: Vec<EpisodeReport> = reports.into_iter().map(|e| e.report).collect();
+    if let Some(lap) = driven.stopped_during {
+        eprintln!("stopped during lap {}: every key is up", lap + 1);
+        if driven.laps.is_empty() {
+            return Ok(());
+        }
+    }
+    let reports: Vec<EpisodeReport> = driven.laps.into_iter().map(|e| e.report).collect();
     print_laps(&reports, args.json)?;
     let track = match (args.live, live.profile) {
         (false, _) => config.world_name(),
@@ -84,20 +94,36 @@ pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The laps `rtrl run` drove to their end, and the one it was stopped during (0-based).
+pub struct Driven {
+    pub laps: Vec<Evaluation>,
+    pub stopped_during: Option<usize>,
+}
+
 /// `episodes` deterministic laps of `policy`, lap k from reset seed k (so `rtrl run` repeats
-/// the final evaluation of `rtrl train`).
+/// the final evaluation of `rtrl train`), until `stop` is raised.
 pub fn drive<E: Env>(
     env: &mut E,
     policy: &Policy,
     episodes: usize,
-) -> anyhow::Result<Vec<Evaluation>> {
-    (0..episodes)
-        .map(|k| {
-            let mut evaluation = evaluate(env, |o| policy.act(o), Some(k as u64))?;
-            evaluation.report.episode = k as u64;
-            Ok(evaluation)
-        })
-        .collect()
+    stop: &AtomicBool,
+) -> anyhow::Result<Driven> {
+    let mut laps = Vec::with_capacity(episodes);
+    for k in 0..episodes {
+        let Some(mut evaluation) = evaluate_until(env, |o| policy.act(o), Some(k as u64), stop)?
+        else {
+            return Ok(Driven {
+                laps,
+                stopped_during: Some(k),
+            });
+        };
+        evaluation.report.episode = k as u64;
+        laps.push(evaluation);
+    }
+    Ok(Driven {
+        laps,
+        stopped_during: None,
+    })
 }
 
 fn print_laps(reports: &[EpisodeReport], json: bool) -> anyhow::Result<()> {

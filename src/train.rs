@@ -165,7 +165,16 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     // Driven as `rtrl run` drives it: through the pure-Rust policy.
     let policy = PolicyFile::read(&dir.join(POLICY_FILE))?.policy;
     let mut env = config.evaluation().make_env(config.seed)?;
-    let mut final_laps = drive(&mut env, &policy, config.train.final_eval_episodes)?;
+    let driven = drive(&mut env, &policy, config.train.final_eval_episodes, stop)?;
+    if let Some(lap) = driven.stopped_during {
+        println!(
+            "stopped during final evaluation lap {}; the run and its policy are saved in {}",
+            lap + 1,
+            dir.display()
+        );
+        return Ok(());
+    }
+    let mut final_laps = driven.laps;
     for lap in &mut final_laps {
         lap.report.env_steps = counters.env_steps;
         lap.report.updates = counters.updates;

@@ -1,7 +1,10 @@
 //! The live racing env on the real `rtrl sim` window: window capture, key presses and
 //! telemetry over loopback, in the real-time loop at 20 Hz; and its startup checks.
 
+use std::io::Read;
 use std::net::TcpListener;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
 
 use control::KeyboardConfig;
 use env::sim::RacingSettings;
@@ -11,7 +14,8 @@ use env::{
 
 mod common;
 use common::{
-    focus_sim_window, rtrl, rtrl_on_cpu, rtrl_that_trains, start_sim, take_display, text,
+    Running, focus_sim_window, newest_frame, oval_policy, rtrl, rtrl_on_cpu, start_sim,
+    take_display, telemetry_stream, text,
 };
 
 fn live_config(address: &str) -> LiveConfig {
@@ -217,26 +221,16 @@ fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
     let Some(_display) = take_display() else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    let training = dir.path().join("train.toml");
-    std::fs::write(&training, common::OVAL_TRAINING).unwrap();
-    let run = dir.path().join("oval");
     // Trained by the default build; in the libtorch-free build, by the one RTRL_TORCH_BIN
     // names, and driven by this one.
-    let trained = rtrl_that_trains(
-        &training,
-        &["train", "--track", "oval", "--out", run.to_str().unwrap()],
-    );
-    assert!(trained.status.success(), "{}", text(&trained.stderr));
-    let stdout = text(&trained.stdout);
-    assert!(stdout.contains("1/1 laps of oval finished"), "{stdout}");
+    let (dir, training, run) = oval_policy();
 
     // This build drives the saved policy through the same lap in the synthetic env, to the
     // step: the final evaluation of `rtrl train` is lap 0 of `rtrl run`.
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
     let replayed = rtrl_on_cpu(
-        &training,
+        training,
         &["run", "--policy", run.to_str().unwrap(), "--json"],
     );
     assert!(replayed.status.success(), "{}", text(&replayed.stderr));
@@ -281,6 +275,67 @@ fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
     assert!((period - 50.0).abs() < 1.0, "20 Hz: {timing}");
     assert!(timing["steps"].as_u64().unwrap() as f64 > 0.9 * lap_time * 20.0);
     assert!(timing["jitter_p99_ms"].as_f64().unwrap() < 10.0, "{timing}");
+}
+
+#[test]
+fn ctrl_c_during_a_live_lap_ends_it_and_lets_every_key_go() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (dir, _, run) = oval_policy();
+    let (_sim, address) = start_sim(&["--track", "oval"]);
+    focus_sim_window();
+    let local = dir.path().join("live-ctrl-c.toml");
+    std::fs::write(&local, live_toml(&address, "oval")).unwrap();
+    let mut stream = telemetry_stream(&address);
+    let mut driving = Running(
+        Command::new(env!("CARGO_BIN_EXE_rtrl"))
+            .args(["--config", local.to_str().unwrap(), "--device", "cpu"])
+            .args(["run", "--live", "--profile", "sim", "--episodes", "5"])
+            .args(["--policy", run.to_str().unwrap()])
+            .env_remove("RTRL_CONFIG")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start rtrl run --live"),
+    );
+    // The trained policy drives the first lap with the accelerator held.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while newest_frame(&mut stream).gas != 1.0 {
+        assert!(Instant::now() < deadline, "the policy never pressed gas");
+    }
+    let interrupted = Command::new("kill")
+        .args(["-INT", &driving.0.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(interrupted.success());
+    let status = driving.0.wait().expect("rtrl run exits");
+    let mut stderr = String::new();
+    let mut stdout = String::new();
+    driving
+        .0
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
+    driving
+        .0
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut stdout)
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let after = newest_frame(&mut stream);
+    assert_eq!(
+        (after.gas, after.brake, after.steer),
+        (0.0, 0.0, 0.0),
+        "after Ctrl-C: {after:?}; rtrl run: {status:?}, {stderr}"
+    );
+    assert!(status.success(), "{status:?}: {stderr}");
+    assert!(stderr.contains("stopped during lap 1"), "{stderr}");
+    assert!(stdout.is_empty(), "no lap was driven to its end: {stdout}");
 }
 
 /// DCAC, with the delays measured by the high-rate mode's capture at 20 Hz.

@@ -1,32 +1,14 @@
 //! `rtrl sim` as a process: telemetry over real loopback TCP, the window on a real X server.
 
-use std::io::Read;
 use std::net::TcpStream;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use reward::Telemetry;
-use reward::telemetry::FRAME_BYTES;
-
 mod common;
-use common::{Running, focus_sim_window, start_sim, take_display, xdotool};
-
-/// A raw connection to the sim's telemetry, reads timing out after 5 s.
-fn telemetry_stream(address: &str) -> TcpStream {
-    let stream = TcpStream::connect(address).expect("connect to the telemetry");
-    stream
-        .set_read_timeout(Some(Duration::from_secs(5)))
-        .unwrap();
-    stream
-}
-
-fn read_frame(stream: &mut TcpStream) -> Telemetry {
-    let mut bytes = [0; FRAME_BYTES];
-    stream
-        .read_exact(&mut bytes)
-        .expect("a whole 44-byte frame");
-    Telemetry::from_plain_bytes(&bytes)
-}
+use common::{
+    Running, focus_sim_window, newest_frame, read_frame, start_sim, take_display, telemetry_stream,
+    xdotool,
+};
 
 #[test]
 fn headless_autopilot_serves_until_the_finish_then_keeps_the_finished_state() {
@@ -133,17 +115,6 @@ fn window_titled_rtrl_sim_opens_on_the_x_display() {
         later.x > first.x,
         "the autopilot drives in the window: {first:?} → {later:?}"
     );
-}
-
-/// Runs `xdotool ARGS` against the display of the test.
-/// The newest frame: reads until the socket has had nothing new for a moment.
-fn newest_frame(stream: &mut TcpStream) -> Telemetry {
-    let mut frame = read_frame(stream);
-    let started = Instant::now();
-    while started.elapsed() < Duration::from_millis(150) {
-        frame = read_frame(stream);
-    }
-    frame
 }
 
 #[test]

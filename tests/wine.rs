@@ -15,10 +15,9 @@ mod common;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
-use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use common::{Spawned, focus_sim_window, rtrl, start_sim_command, take_display, text};
+use common::{Spawned, focus_sim_window, oval_policy, rtrl, start_sim_command, take_display, text};
 use reward::TelemetryClient;
 
 const NEEDS_WINE: &str = "needs Wine and the Windows build: ./x test runs it";
@@ -57,24 +56,6 @@ fn json_lines(stdout: &str) -> Vec<serde_json::Value> {
         .filter(|line| line.starts_with('{'))
         .map(|line| serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}")))
         .collect()
-}
-
-/// An SAC policy trained in the synthetic env on the oval until it laps (the Linux live test's
-/// config), trained once by this build for every test here.
-fn oval_policy() -> &'static (tempfile::TempDir, PathBuf, PathBuf) {
-    static POLICY: OnceLock<(tempfile::TempDir, PathBuf, PathBuf)> = OnceLock::new();
-    POLICY.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap();
-        let config = dir.path().join("train.toml");
-        std::fs::write(&config, common::OVAL_TRAINING).unwrap();
-        let run = dir.path().join("oval");
-        let trained = common::rtrl_that_trains(
-            &config,
-            &["train", "--track", "oval", "--out", run.to_str().unwrap()],
-        );
-        assert!(trained.status.success(), "{}", text(&trained.stderr));
-        (dir, config, run)
-    })
 }
 
 /// `rtrl.exe sim --headless --autopilot` on the oval, four times faster than real time, and the

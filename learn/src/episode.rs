@@ -1,6 +1,8 @@
 //! Episodes driven by a fixed policy and how a run scores them: what `rtrl run`, the
 //! evaluations of a training run and its final laps share.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use env::{Env, EnvError, Observation};
 use serde::{Deserialize, Serialize};
 
@@ -35,9 +37,22 @@ pub struct Evaluation {
 /// Runs one episode choosing actions with `act`.
 pub fn evaluate<E: Env>(
     env: &mut E,
-    mut act: impl FnMut(&Observation) -> Vec<f32>,
+    act: impl FnMut(&Observation) -> Vec<f32>,
     seed: Option<u64>,
 ) -> Result<Evaluation, EnvError> {
+    let never = AtomicBool::new(false);
+    Ok(evaluate_until(env, act, seed, &never)?.expect("the episode is never stopped"))
+}
+
+/// Runs one episode choosing actions with `act`, unless `stop` is raised between two of its
+/// steps: then it returns at once, with none (the caller drops the env, which lets go of the
+/// controls).
+pub fn evaluate_until<E: Env>(
+    env: &mut E,
+    mut act: impl FnMut(&Observation) -> Vec<f32>,
+    seed: Option<u64>,
+    stop: &AtomicBool,
+) -> Result<Option<Evaluation>, EnvError> {
     let (mut observation, info) = env.reset(seed)?;
     let mut evaluation = Evaluation {
         report: EpisodeReport {
@@ -47,6 +62,9 @@ pub fn evaluate<E: Env>(
         positions: info.position.into_iter().collect(),
     };
     loop {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
         let step = env.step(&act(&observation))?;
         let report = &mut evaluation.report;
         report.episode_return += step.reward;
@@ -55,7 +73,7 @@ pub fn evaluate<E: Env>(
         report.finished = step.info.end == Some(reward::EpisodeEnd::Finished);
         evaluation.positions.extend(step.info.position);
         if step.done() {
-            return Ok(evaluation);
+            return Ok(Some(evaluation));
         }
         observation = step.observation;
     }

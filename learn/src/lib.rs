@@ -17,7 +17,7 @@ pub mod episode;
 pub mod run_folder;
 
 pub use config::{Algorithm, ConfigError, LearnerConfig, TrainConfig};
-pub use episode::{EpisodeReport, Evaluation, Score, evaluate};
+pub use episode::{EpisodeReport, Evaluation, Score, evaluate, evaluate_until};
 pub use run_folder::{LapSummary, RunFolderError, RunLog, TrainEvent, UpdateStats};
 
 #[cfg(feature = "torch")]

@@ -274,3 +274,54 @@ impl Spawned {
         let _ = self.process.0.wait();
     }
 }
+
+/// A raw connection to the sim's telemetry, reads timing out after 5 s.
+pub fn telemetry_stream(address: &str) -> std::net::TcpStream {
+    let stream = std::net::TcpStream::connect(address).expect("connect to the telemetry");
+    stream
+        .set_read_timeout(Some(Duration::from_secs(5)))
+        .unwrap();
+    stream
+}
+
+/// The next 44-byte telemetry frame.
+pub fn read_frame(stream: &mut std::net::TcpStream) -> reward::Telemetry {
+    use std::io::Read;
+    let mut bytes = [0; reward::telemetry::FRAME_BYTES];
+    stream
+        .read_exact(&mut bytes)
+        .expect("a whole 44-byte frame");
+    reward::Telemetry::from_plain_bytes(&bytes)
+}
+
+/// The newest frame: reads until the socket has had nothing new for a moment.
+pub fn newest_frame(stream: &mut std::net::TcpStream) -> reward::Telemetry {
+    let mut frame = read_frame(stream);
+    let started = Instant::now();
+    while started.elapsed() < Duration::from_millis(150) {
+        frame = read_frame(stream);
+    }
+    frame
+}
+
+/// An SAC policy trained in the synthetic env on the oval until it laps (`OVAL_TRAINING`),
+/// trained once per test binary by an rtrl that can train: the folder, the training config and
+/// the run.
+pub fn oval_policy() -> &'static (tempfile::TempDir, std::path::PathBuf, std::path::PathBuf) {
+    type Trained = (tempfile::TempDir, std::path::PathBuf, std::path::PathBuf);
+    static POLICY: std::sync::OnceLock<Trained> = std::sync::OnceLock::new();
+    POLICY.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let config = dir.path().join("train.toml");
+        std::fs::write(&config, OVAL_TRAINING).unwrap();
+        let run = dir.path().join("oval");
+        let trained = rtrl_that_trains(
+            &config,
+            &["train", "--track", "oval", "--out", run.to_str().unwrap()],
+        );
+        assert!(trained.status.success(), "{}", text(&trained.stderr));
+        let stdout = text(&trained.stdout);
+        assert!(stdout.contains("1/1 laps of oval finished"), "{stdout}");
+        (dir, config, run)
+    })
+}
