@@ -67,6 +67,9 @@ impl Config {
         config.learner.validate()?;
         config.train.validate()?;
         config.remote.validate()?;
+        config.live.validate()?;
+        config.images.validate()?;
+        config.keyboard.validate()?;
         config.check_delays()?;
         Ok(config)
     }
@@ -238,6 +241,56 @@ mod tests {
             format!("{err:#}").contains("obs_capture = 0.2 must lie between"),
             "{err:#}"
         );
+    }
+
+    /// Values that panicked where they were used (a `Duration` from a negative, infinite or
+    /// too large number of seconds; an `Instant` plus a tap of 2⁶³ ms) or were refused only
+    /// deep inside a command (`[images] side = 0`, by the CNN's builder): the config is now
+    /// refused as it is read, with the key and the reason.
+    #[test]
+    fn values_that_would_panic_are_refused_with_the_key() {
+        for (toml, reason) in [
+            (
+                "[real_time]\ntime_step = 1e300",
+                "time_step = 1e300 must lie in (0, 60]",
+            ),
+            (
+                "[real_time]\ntimeout_factor = 1e300",
+                "timeout_factor = 1e300 must lie",
+            ),
+            (
+                "[live]\ntelemetry_timeout = inf",
+                "telemetry_timeout = inf must lie",
+            ),
+            (
+                "[live]\ntelemetry_timeout = -1.0",
+                "telemetry_timeout = -1.0 must lie",
+            ),
+            (
+                "[live]\nstart_wait = -1.0",
+                "start_wait = -1.0 must lie in [0, 600]",
+            ),
+            ("[live]\nstart_wait = 1e300", "start_wait = 1e300 must lie"),
+            ("[live]\nstart_wait = nan", "start_wait = NaN must lie"),
+            (
+                "[images]\nside = 0",
+                "[images] side = 0 must lie in 8 … 1024",
+            ),
+            ("[images]\ndepth = 0", "depth = 0 in 1 … 16"),
+            (
+                "[keyboard]\nhold_ms = 9223372036854775807",
+                "[keyboard] hold_ms = 9223372036854775807",
+            ),
+            (
+                "[keyboard]\nhold_ms = 0",
+                "hold_ms = 0 must lie in 1 … 5000",
+            ),
+            ("[remote]\nbatch_seconds = 1e300", "batch_seconds = 1e300"),
+            ("[remote]\nbackoff_max = inf", "backoff_max = inf must lie"),
+        ] {
+            let err = Config::parse(toml).expect_err(toml);
+            assert!(format!("{err:#}").contains(reason), "{toml}: {err:#}");
+        }
     }
 
     #[test]

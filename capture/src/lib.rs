@@ -18,7 +18,7 @@ mod x11_shm;
 pub use frame::{Frame, FrameError};
 pub use lidar::{Lidar, LidarConfig, LidarHistory};
 pub use sequence::{Sequence, SequenceWriter};
-pub use stack::{FrameStack, GreyResizer, StackConfig};
+pub use stack::{FrameStack, GreyResizer, StackConfig, StackConfigError};
 pub use window::{CaptureMethod, WindowCapture, WindowError};
 
 /// Where frames come from: a live window, a recorded sequence.

@@ -19,6 +19,32 @@ pub struct StackConfig {
     pub depth: usize,
 }
 
+/// An `[images]` setting out of range.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("[images] {0}")]
+pub struct StackConfigError(pub String);
+
+impl StackConfig {
+    /// The largest side and depth a stack may have: a 1024×1024×16 stack is 16 MiB a step.
+    pub const MAX_SIDE: usize = 1024;
+    pub const MAX_DEPTH: usize = 16;
+
+    pub fn validate(&self) -> Result<(), StackConfigError> {
+        if !(8..=Self::MAX_SIDE).contains(&self.side)
+            || !(1..=Self::MAX_DEPTH).contains(&self.depth)
+        {
+            return Err(StackConfigError(format!(
+                "side = {} must lie in 8 … {} and depth = {} in 1 … {}",
+                self.side,
+                Self::MAX_SIDE,
+                self.depth,
+                Self::MAX_DEPTH
+            )));
+        }
+        Ok(())
+    }
+}
+
 impl Default for StackConfig {
     fn default() -> Self {
         Self { side: 64, depth: 4 }

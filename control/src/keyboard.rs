@@ -40,6 +40,22 @@ pub struct KeyboardConfig {
     pub hold_ms: u64,
 }
 
+impl KeyboardConfig {
+    /// The longest tap: a respawn tap held for seconds would be a stuck key of its own.
+    pub const MAX_HOLD_MS: u64 = 5_000;
+
+    pub fn validate(&self) -> Result<(), crate::ControlError> {
+        if !(1..=Self::MAX_HOLD_MS).contains(&self.hold_ms) {
+            return Err(crate::ControlError::Config(format!(
+                "hold_ms = {} must lie in 1 … {} (a tap lasts at least one game frame)",
+                self.hold_ms,
+                Self::MAX_HOLD_MS
+            )));
+        }
+        Ok(())
+    }
+}
+
 impl Default for KeyboardConfig {
     fn default() -> Self {
         Self {

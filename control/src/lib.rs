@@ -21,6 +21,8 @@ pub enum ControlError {
     Keyboard(String),
     #[error("gamepad: {0}")]
     Gamepad(String),
+    #[error("[keyboard] {0}")]
+    Config(String),
 }
 
 /// The real-time loop owns its controller on another thread than the one that made it.

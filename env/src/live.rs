@@ -132,6 +132,27 @@ impl Default for LiveConfig {
 }
 
 impl LiveConfig {
+    /// The longest telemetry silence and start wait one may configure, seconds.
+    pub const MAX_WAIT: f64 = 600.0;
+
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let wait = |x: f64| (0.0..=Self::MAX_WAIT).contains(&x);
+        if !(wait(self.telemetry_timeout) && self.telemetry_timeout > 0.0) {
+            return Err(EnvError::Setup(format!(
+                "[live] telemetry_timeout = {:?} must lie in (0, {}] seconds",
+                self.telemetry_timeout,
+                Self::MAX_WAIT
+            )));
+        }
+        if let Some(start_wait) = self.start_wait.filter(|&x| !wait(x)) {
+            return Err(EnvError::Setup(format!(
+                "[live] start_wait = {start_wait:?} must lie in [0, {}] seconds",
+                Self::MAX_WAIT
+            )));
+        }
+        Ok(())
+    }
+
     pub fn window_title(&self) -> &str {
         self.window
             .as_deref()

@@ -123,17 +123,18 @@ impl RemoteConfig {
                     .into(),
             ));
         }
-        let positive = |x: f64| x > 0.0 && x.is_finite();
-        let waits_valid = positive(self.batch_seconds)
-            && positive(self.backoff_initial)
-            && self.backoff_max >= self.backoff_initial
-            && self.backoff_max.is_finite();
+        // An hour at most: a wait past `Duration`'s range panics, and none needs that long.
+        let wait = |x: f64| x > 0.0 && x <= 3600.0;
+        let waits_valid = wait(self.batch_seconds)
+            && wait(self.backoff_initial)
+            && wait(self.backoff_max)
+            && self.backoff_max >= self.backoff_initial;
         if !waits_valid {
-            return Err(RemoteError::Setup(
-                "[remote] batch_seconds and backoff_initial must be positive, backoff_max at \
-                 least backoff_initial"
-                    .into(),
-            ));
+            return Err(RemoteError::Setup(format!(
+                "[remote] batch_seconds = {:?}, backoff_initial = {:?} and backoff_max = {:?} must lie \
+                 in (0, 3600] seconds, backoff_max at least backoff_initial",
+                self.batch_seconds, self.backoff_initial, self.backoff_max
+            )));
         }
         Ok(())
     }

@@ -63,18 +63,26 @@ impl RealTimeConfig {
         }
     }
 
+    /// The longest time step, seconds (a step is a few ms to a second; a `Duration` holds no
+    /// more than 1.8e19 s).
+    pub const MAX_TIME_STEP: f64 = 60.0;
+
     pub fn validate(&self) -> Result<(), EnvError> {
         let positive = |x: f64| x > 0.0 && x.is_finite();
-        let problem = if !positive(self.time_step) {
-            Some(format!("time_step = {} must be positive", self.time_step))
+        let problem = if !(positive(self.time_step) && self.time_step <= Self::MAX_TIME_STEP) {
+            Some(format!(
+                "time_step = {:?} must lie in (0, {}] seconds",
+                self.time_step,
+                Self::MAX_TIME_STEP
+            ))
         } else if !(0.0..=self.time_step).contains(&self.obs_capture) {
             Some(format!(
                 "obs_capture = {} must lie between 0 and time_step = {}",
                 self.obs_capture, self.time_step
             ))
-        } else if !positive(self.timeout_factor) {
+        } else if !(positive(self.timeout_factor) && self.timeout_factor <= 100.0) {
             Some(format!(
-                "timeout_factor = {} must be positive",
+                "timeout_factor = {:?} must lie in (0, 100]",
                 self.timeout_factor
             ))
         } else if self.ep_max_length == 0 {
