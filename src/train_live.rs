@@ -3,7 +3,7 @@
 //! never stall the control loop), and a worker driving the live window on this thread.
 
 use std::path::Path;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use env::{Env, LiveRacing, RealTimeEnv};
@@ -17,6 +17,15 @@ use remote::{
 
 use crate::config::Config;
 use crate::trainer::{run_trainer, start_learning};
+
+/// Raises the stop flag when dropped, unwinding included.
+struct RaiseOnDrop(&'static AtomicBool);
+
+impl Drop for RaiseOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
 
 pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()> {
     let racing = config.racing();
@@ -55,15 +64,14 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
         std::thread::Builder::new()
             .name("rtrl-trainer".into())
             .spawn(move || {
-                let learnt = (|| -> anyhow::Result<Counters> {
+                // Done, failed or panicked: the worker stops driving.
+                let _stop_the_worker = RaiseOnDrop(stop);
+                (|| -> anyhow::Result<Counters> {
                     let (learning, _) = start_learning(&config, &dir, resume, &space, action_dim)?;
                     let mut trainer = RemoteTrainer::new(learning, settings);
                     run_trainer(&mut trainer, stop, &dir)?;
                     Ok(trainer.learning().counters().clone())
-                })();
-                // Done (or failed): the worker stops driving.
-                stop.store(true, Ordering::Relaxed);
-                learnt
+                })()
             })
             .context("starting the trainer thread")?
     };
@@ -87,6 +95,10 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
         }
     });
     stop.store(true, Ordering::Relaxed);
+    // Every key up before the trainer's final checkpoint (the worker let go unless it failed).
+    if let Err(error) = env.pause() {
+        tracing::warn!(%error, "letting go of the controls");
+    }
     let counters = trainer
         .join()
         .map_err(|_| anyhow::anyhow!("the trainer thread panicked"))??;

@@ -246,6 +246,10 @@ impl<E: Env> DelayedEnv<E> {
 }
 
 impl<E: Env> Env for DelayedEnv<E> {
+    fn pause(&mut self) -> Result<(), EnvError> {
+        self.env.pause()
+    }
+
     fn observation_space(&self) -> ObservationSpace {
         let space = self.buffer.extend_space(self.env.observation_space());
         if self.config.one_hot {

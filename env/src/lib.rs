@@ -236,6 +236,12 @@ pub trait Env {
     fn reset(&mut self, seed: Option<u64>) -> Result<(Observation, Info), EnvError>;
     /// Applies `action` (in `[-1, 1]^dim`) for one time step.
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError>;
+    /// Pauses the world after the step in flight and lets go of its controls (a live game:
+    /// every key up), before the caller does something slow; the next `step` returns that
+    /// step's observation. A simulated world has nothing to let go of.
+    fn pause(&mut self) -> Result<(), EnvError> {
+        Ok(())
+    }
 }
 
 /// An env chosen at run time (`rtrl train --env … --delayed`).
@@ -251,6 +257,9 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
         (**self).step(action)
+    }
+    fn pause(&mut self) -> Result<(), EnvError> {
+        (**self).pause()
     }
 }
 

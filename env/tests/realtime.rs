@@ -243,12 +243,12 @@ fn the_action_buffer_truncation_and_wait_follow_the_config() {
 }
 
 #[test]
-fn after_wait_the_clock_restarts_without_a_timeout() {
+fn after_a_pause_the_clock_restarts_without_a_timeout() {
     let _one = one_at_a_time();
     let (mut env, log) = env_at(20.0);
     env.reset(None).unwrap();
     env.step(&[0.0]).unwrap();
-    env.wait().unwrap();
+    env.pause().unwrap();
     std::thread::sleep(Duration::from_millis(200));
     let step = env.step(&[1.0]).unwrap();
     assert_eq!(

@@ -141,8 +141,8 @@ enum NetEvent {
     Fatal(RemoteError),
 }
 
-/// Drives `env` until `stop` is raised or `settings.episodes` are done, then sends what is
-/// buffered (for up to 10 s). Fails on an env error, a refused token, a protocol mismatch or
+/// Drives `env` until `stop` is raised or `settings.episodes` are done, then pauses it (a live
+/// game: every key up) and sends what is buffered (for up to 10 s). Fails on an env error, a refused token, a protocol mismatch or
 /// weights of another shape.
 pub fn run<E: Env>(
     env: &mut E,
@@ -291,7 +291,8 @@ pub fn run<E: Env>(
             }
         }
     }
-    // What is still buffered gets 10 s to reach the relay.
+    // Every key up before the slow part: what is still buffered gets 10 s to reach the relay.
+    env.pause()?;
     let deadline = Instant::now() + Duration::from_secs(10);
     while outbox.len() > 0 && Instant::now() < deadline {
         drain(&mut arrived, report.steps, &mut on_event)?;

@@ -139,17 +139,6 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
         self.config.capture == CaptureTiming::Continuous
     }
 
-    /// Pauses the world (the interface's `wait`) after the step in flight; the next `step`
-    /// returns that step's observation and restarts the clock without a timeout warning.
-    pub fn wait(&mut self) -> Result<(), EnvError> {
-        if self.running.take().is_some() {
-            let newest = self.newest();
-            self.capture.halt()?;
-            self.paused = Some(newest);
-        }
-        self.interface.wait()
-    }
-
     /// Starts a step: sends `action` now; in step mode has the worker capture at
     /// `nominal_start + obs_capture`, in continuous mode makes sure the stream runs.
     fn start_step(&mut self, action: &[f32], nominal_start: Instant) -> Result<(), EnvError> {
@@ -272,6 +261,17 @@ impl<I: RealTimeInterface> RealTimeEnv<I> {
 }
 
 impl<I: RealTimeInterface> Env for RealTimeEnv<I> {
+    /// Pauses the world (the interface's `wait`) after the step in flight; the next `step`
+    /// returns that step's observation and restarts the clock without a timeout warning.
+    fn pause(&mut self) -> Result<(), EnvError> {
+        if self.running.take().is_some() {
+            let newest = self.newest();
+            self.capture.halt()?;
+            self.paused = Some(newest);
+        }
+        self.interface.wait()
+    }
+
     fn observation_space(&self) -> ObservationSpace {
         self.actions.extend_space(self.observation_space.clone())
     }
