@@ -170,6 +170,92 @@ fn a_missing_window_a_wrong_size_and_a_silent_feed_are_refused_clearly() {
     assert!(text.contains("no fresh telemetry"), "{text}");
 }
 
+/// A feed between the sim's telemetry and the env that stops forwarding, its connection kept
+/// open: a game whose plugin went quiet.
+struct QuietingFeed {
+    address: String,
+    quiet: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl QuietingFeed {
+    fn forwarding(upstream: &str) -> Self {
+        use std::io::Write;
+        use std::sync::atomic::Ordering;
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let address = listener.local_addr().unwrap().to_string();
+        let quiet = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (flag, upstream) = (quiet.clone(), upstream.to_owned());
+        std::thread::spawn(move || {
+            let Ok((mut env_side, _)) = listener.accept() else {
+                return;
+            };
+            let mut sim_side = std::net::TcpStream::connect(upstream).unwrap();
+            let mut bytes = [0; 4096];
+            while let Ok(n @ 1..) = sim_side.read(&mut bytes) {
+                if !flag.load(Ordering::Relaxed) && env_side.write_all(&bytes[..n]).is_err() {
+                    return;
+                }
+            }
+        });
+        Self { address, quiet }
+    }
+}
+
+#[test]
+fn a_feed_that_goes_quiet_lets_every_key_go_at_once_and_fails_the_step() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, address) = start_sim(&[]);
+    focus_sim_window();
+    let feed = QuietingFeed::forwarding(&address);
+    let mut config = live_config(&feed.address);
+    config.telemetry_timeout = 4.0;
+    config.telemetry_stale = 0.3;
+    let settings = RacingSettings::default();
+    let mut env = RealTimeEnv::new(connect(&config).unwrap(), settings.timing.clone()).unwrap();
+    let mut window_feed = telemetry_stream(&address);
+    env.reset(None).unwrap();
+    for _ in 0..20 {
+        env.step(&[1.0, -1.0, 0.0]).unwrap();
+    }
+    assert_eq!(newest_frame(&mut window_feed).gas, 1.0, "driving");
+
+    feed.quiet.store(true, std::sync::atomic::Ordering::Relaxed);
+    let quiet_since = Instant::now();
+    // How long the window still sees the gas held.
+    let gas_up = std::thread::spawn(move || {
+        while newest_frame(&mut window_feed).gas != 0.0 {
+            if quiet_since.elapsed() > Duration::from_secs(3) {
+                return None;
+            }
+        }
+        Some(quiet_since.elapsed())
+    });
+    let failed = loop {
+        match env.step(&[1.0, -1.0, 0.0]) {
+            Ok(_) => assert!(
+                quiet_since.elapsed() < Duration::from_millis(1500),
+                "a step {:.1} s into the silence returned an observation",
+                quiet_since.elapsed().as_secs_f64()
+            ),
+            Err(error) => break error,
+        }
+    };
+    // The keys went up at the first stale frame, long before the step gave up.
+    let gas_up = gas_up
+        .join()
+        .unwrap()
+        .expect("the gas is still held 3 s into the silence");
+    assert!(gas_up < Duration::from_secs(2), "gas up after {gas_up:?}");
+    let text = failed.to_string();
+    assert!(text.contains("telemetry"), "{text}");
+    eprintln!(
+        "quiet feed: gas up after {gas_up:?}, the step failed after {:.1} s: {text}",
+        quiet_since.elapsed().as_secs_f64()
+    );
+}
+
 #[test]
 fn trackmania_needs_a_demonstration_path_and_a_corrupt_one_is_named() {
     let config = LiveConfig {

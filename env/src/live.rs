@@ -110,6 +110,9 @@ pub struct LiveConfig {
     pub controller: ControllerKind,
     /// Seconds without a fresh telemetry frame before the env fails.
     pub telemetry_timeout: f64,
+    /// A telemetry frame older than this (seconds) is stale: no observation is built from it;
+    /// every key goes up and the step waits (up to `telemetry_timeout`) for a newer frame.
+    pub telemetry_stale: f64,
     /// Seconds from the respawn to the start (default: the profile's).
     pub start_wait: Option<f64>,
 }
@@ -126,6 +129,7 @@ impl Default for LiveConfig {
             capture: CaptureMethod::Auto,
             controller: ControllerKind::Keyboard,
             telemetry_timeout: 10.0,
+            telemetry_stale: 0.5,
             start_wait: None,
         }
     }
@@ -142,6 +146,12 @@ impl LiveConfig {
                 "[live] telemetry_timeout = {:?} must lie in (0, {}] seconds",
                 self.telemetry_timeout,
                 Self::MAX_WAIT
+            )));
+        }
+        if !(self.telemetry_stale > 0.0 && self.telemetry_stale <= self.telemetry_timeout) {
+            return Err(EnvError::Setup(format!(
+                "[live] telemetry_stale = {:?} must lie in (0, telemetry_timeout = {:?}] seconds",
+                self.telemetry_stale, self.telemetry_timeout
             )));
         }
         if let Some(start_wait) = self.start_wait.filter(|&x| !wait(x)) {
@@ -217,6 +227,7 @@ pub struct LiveRacing {
     sight: Mutex<Sight>,
     telemetry: TelemetryClient,
     telemetry_timeout: Duration,
+    telemetry_stale: Duration,
     start_wait: Duration,
 }
 
@@ -295,21 +306,26 @@ impl LiveRacing {
             }),
             telemetry,
             telemetry_timeout,
+            telemetry_stale: Duration::from_secs_f64(config.telemetry_stale),
             start_wait: Duration::from_secs_f64(
                 config.start_wait.unwrap_or(config.profile.start_wait()),
             ),
         })
     }
 
-    /// The newest telemetry frame, if it is fresh.
+    /// The newest telemetry frame if it is fresh. A stale one (a feed gone quiet, connected
+    /// or not) is not used: every key goes up at once, and a newer frame has
+    /// `telemetry_timeout` to come (the step times out meanwhile) before the env fails.
     fn fresh_telemetry(&self) -> Result<Received, EnvError> {
-        match self.telemetry.latest() {
-            Some(received) if received.age() < self.telemetry_timeout => Ok(received),
-            Some(received) => Ok(self
-                .telemetry
-                .wait_newer(received.sequence, self.telemetry_timeout)?),
-            None => Ok(self.telemetry.wait_newer(0, self.telemetry_timeout)?),
+        let latest = self.telemetry.latest();
+        if let Some(received) = latest.filter(|r| r.age() < self.telemetry_stale) {
+            return Ok(received);
         }
+        lock(&self.controller).release_all()?;
+        let newest_sequence = latest.map_or(0, |r| r.sequence);
+        Ok(self
+            .telemetry
+            .wait_newer(newest_sequence, self.telemetry_timeout)?)
     }
 
     /// Waits for a frame sent after `since` that shows the car back at the start.

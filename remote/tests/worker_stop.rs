@@ -76,6 +76,14 @@ fn a_stopped_worker_lets_go_of_the_controls_before_it_drains_its_buffer() {
     assert!(report.unsent_batches > 0, "{report:?}");
     let (stopped, paused) = (env.stopped_at.unwrap(), env.paused_at.expect("paused"));
     // Paused at once, then the drain's 10 s (margins wide: seconds against milliseconds).
-    assert!(paused - stopped < Duration::from_secs(2), "{:?}", paused - stopped);
-    assert!(returned - paused > Duration::from_secs(5), "{:?}", returned - paused);
+    assert!(
+        paused - stopped < Duration::from_secs(2),
+        "{:?}",
+        paused - stopped
+    );
+    assert!(
+        returned - paused > Duration::from_secs(5),
+        "{:?}",
+        returned - paused
+    );
 }
