@@ -396,7 +396,93 @@ fn record_from_a_silent_feed_says_so_and_writes_nothing() {
     assert!(!file.exists());
 }
 
-/// Waits for the `rtrl-sim` window and gives it the keyboard focus.
+/// A feed that drives 0 → 2 m along x to the finish, with one frame between whose `bad`
+/// value no car sends.
+fn feed_with_one_bad_frame(bad: reward::Telemetry) -> String {
+    use std::io::Write;
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let address = listener.local_addr().unwrap().to_string();
+    std::thread::spawn(move || {
+        let Ok((mut stream, _)) = listener.accept() else {
+            return;
+        };
+        let at = |x: f32, finished: f32| reward::Telemetry {
+            x,
+            distance: x,
+            speed: 20.0,
+            finished,
+            ..reward::Telemetry::default()
+        };
+        let frames = (0..=10)
+            .map(|k| at(k as f32 * 0.1, 0.0))
+            .chain([bad])
+            .chain((11..=20).map(|k| at(k as f32 * 0.1, 0.0)))
+            .chain([at(2.0, 1.0); 20]);
+        for frame in frames {
+            if stream.write_all(&frame.to_plain_bytes()).is_err() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::thread::sleep(Duration::from_secs(30));
+    });
+    address
+}
+
+#[test]
+fn record_refuses_an_infinite_a_far_away_and_a_nan_position_and_writes_the_lap() {
+    for bad in [
+        reward::Telemetry {
+            x: f32::INFINITY,
+            ..reward::Telemetry::default()
+        },
+        reward::Telemetry {
+            z: 1e30,
+            ..reward::Telemetry::default()
+        },
+        reward::Telemetry {
+            y: f32::NAN,
+            ..reward::Telemetry::default()
+        },
+    ] {
+        let address = feed_with_one_bad_frame(bad);
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("lap.path.json");
+        let mut recording = Running(
+            Command::new(env!("CARGO_BIN_EXE_rtrl"))
+                .args(["record", "--telemetry", &address, "--out"])
+                .arg(&file)
+                .env_remove("RTRL_CONFIG")
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap(),
+        );
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let status = loop {
+            if let Some(status) = recording.0.try_wait().unwrap() {
+                break status;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{bad:?}: still recording after 20 s"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        let mut stderr = String::new();
+        std::io::Read::read_to_string(&mut recording.0.stderr.take().unwrap(), &mut stderr)
+            .unwrap();
+        assert!(status.success(), "{bad:?}: {stderr}");
+        assert!(stderr.contains("refused a telemetry frame"), "{stderr}");
+        let path = reward::ReferencePath::load(&file).unwrap();
+        assert!(
+            (path.length - 2.0).abs() < 0.01,
+            "{bad:?}: the lap 0 → 2 m: {} m",
+            path.length
+        );
+    }
+}
+
 #[test]
 fn keyboard_controller_drives_the_sim_and_releases_every_key_on_drop_and_panic() {
     use control::{Action, Controller, KeyboardConfig, KeyboardController};

@@ -56,6 +56,9 @@ struct Shared {
     arrived: Condvar,
     connected: AtomicBool,
     connections: std::sync::atomic::AtomicU64,
+    /// Frames refused as implausible, and why the newest of them was.
+    rejected: std::sync::atomic::AtomicU64,
+    rejection: Mutex<Option<String>>,
 }
 
 /// A connection to the telemetry feed, kept up until dropped.
@@ -96,7 +99,7 @@ impl TelemetryClient {
 
     /// The newest frame so far, if any.
     pub fn latest(&self) -> Option<Received> {
-        *self.shared.latest.lock().unwrap_or_else(|e| e.into_inner())
+        *lock(&self.shared.latest)
     }
 
     /// Times the feed was (re)connected.
@@ -104,10 +107,15 @@ impl TelemetryClient {
         self.shared.connections.load(Ordering::Relaxed)
     }
 
+    /// Frames refused so far because no car could send them ([`Telemetry::implausible`]).
+    pub fn rejected(&self) -> u64 {
+        self.shared.rejected.load(Ordering::Relaxed)
+    }
+
     /// The first frame newer than `sequence` (0: any frame), waiting at most `timeout`.
     pub fn wait_newer(&self, sequence: u64, timeout: Duration) -> Result<Received, TelemetryError> {
         let started = Instant::now();
-        let guard = self.shared.latest.lock().unwrap_or_else(|e| e.into_inner());
+        let guard = lock(&self.shared.latest);
         let (guard, _) = self
             .shared
             .arrived
@@ -120,10 +128,16 @@ impl TelemetryClient {
             _ => Err(TelemetryError::Silent {
                 address: self.address.clone(),
                 seconds: started.elapsed().as_secs_f64(),
-                state: if self.shared.connected.load(Ordering::Relaxed) {
-                    "connected, but no frames".into()
-                } else {
-                    "cannot connect".into()
+                state: match (
+                    self.shared.connected.load(Ordering::Relaxed),
+                    lock(&self.shared.rejection).clone(),
+                ) {
+                    (false, _) => "cannot connect".into(),
+                    (true, None) => "connected, but no frames".into(),
+                    (true, Some(why)) => format!(
+                        "connected, but {} frames were refused, the newest because {why}",
+                        self.rejected()
+                    ),
                 },
             }),
         }
@@ -137,6 +151,10 @@ impl Drop for TelemetryClient {
             let _ = reader.join();
         }
     }
+}
+
+fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    mutex.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 fn read_forever(address: std::net::SocketAddr, shared: &Shared, stop: &AtomicBool) {
@@ -220,15 +238,23 @@ fn read_frames(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool, sequen
                     None,
                 )
             };
-            *sequence += whole as u64;
-            let received = Received {
-                telemetry: decoded.0,
-                game_time_ms: decoded.1,
-                sequence: *sequence,
-                received_at,
-            };
-            *shared.latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(received);
-            shared.arrived.notify_all();
+            if let Some(why) = decoded.0.implausible() {
+                // Not published: no observation, reward or path point is made of it.
+                if shared.rejected.fetch_add(1, Ordering::Relaxed) == 0 {
+                    tracing::warn!("refused a telemetry frame: {why}");
+                }
+                *lock(&shared.rejection) = Some(why);
+            } else {
+                *lock(&shared.rejection) = None;
+                *sequence += whole as u64;
+                *lock(&shared.latest) = Some(Received {
+                    telemetry: decoded.0,
+                    game_time_ms: decoded.1,
+                    sequence: *sequence,
+                    received_at,
+                });
+                shared.arrived.notify_all();
+            }
         }
         pending = filled - whole * size;
         buffer.copy_within(whole * size..filled, 0);
@@ -248,6 +274,39 @@ mod tests {
             ..Telemetry::default()
         }
         .to_plain_bytes()
+    }
+
+    #[test]
+    fn frames_no_car_sends_are_refused_and_a_feed_of_only_those_says_why() {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let client = TelemetryClient::connect(&listener.local_addr().unwrap().to_string()).unwrap();
+        let (mut server, _) = listener.accept().unwrap();
+        let bad = [
+            Telemetry {
+                x: f32::NAN,
+                ..Telemetry::default()
+            },
+            Telemetry {
+                gas: 7.0,
+                ..Telemetry::default()
+            },
+        ];
+        for frame in bad {
+            server.write_all(&frame.to_plain_bytes()).unwrap();
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let err = client
+            .wait_newer(0, Duration::from_millis(300))
+            .unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("2 frames were refused, the newest because gas = 7 lies outside [0, 1]"),
+            "{err}"
+        );
+        assert_eq!((client.rejected(), client.latest()), (2, None));
+        server.write_all(&frame(1.0)).unwrap();
+        let good = client.wait_newer(0, Duration::from_secs(5)).unwrap();
+        assert_eq!((good.sequence, good.telemetry.x), (1, 1.0));
     }
 
     #[test]

@@ -17,8 +17,13 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::Telemetry;
+
 pub const FORMAT: &str = "rtrl-path";
 pub const VERSION: u32 = 1;
+/// The most points a resampled path may have (100 km at 0.1 m): more is a position gone wild,
+/// refused before it allocates.
+pub const MAX_POINTS: usize = 1_000_000;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PathError {
@@ -53,6 +58,25 @@ impl ReferencePath {
     /// them, by linear interpolation; repeated positions are skipped.
     pub fn resample(positions: &[[f64; 3]], spacing: f64, source: &str) -> Result<Self, PathError> {
         assert!(spacing > 0.0, "spacing must be positive");
+        let invalid = |problem: String| PathError::Invalid {
+            path: source.to_owned(),
+            problem,
+        };
+        if let Some(far) = positions.iter().find(|p| {
+            p.iter()
+                .any(|v| !v.is_finite() || v.abs() > f64::from(Telemetry::MAX_POSITION))
+        }) {
+            return Err(invalid(format!(
+                "the position {far:?} is not a finite number within ±{} m",
+                Telemetry::MAX_POSITION
+            )));
+        }
+        let line: f64 = positions.windows(2).map(|p| distance(p[0], p[1])).sum();
+        if line / spacing > MAX_POINTS as f64 {
+            return Err(invalid(format!(
+                "{line:.0} m at {spacing} m spacing would be more than {MAX_POINTS} points"
+            )));
+        }
         let mut points = Vec::new();
         // Length of the line before the current pair, and the index of the next point due.
         let mut length = 0.0;
@@ -163,6 +187,25 @@ mod tests {
         for (got, want) in path.points.iter().zip(expected) {
             assert!(distance(*got, want) < 1e-12, "{got:?} vs {want:?}");
         }
+    }
+
+    #[test]
+    fn a_position_no_car_reaches_is_refused_before_anything_is_allocated() {
+        for wild in [f64::INFINITY, f64::NAN, 1e30] {
+            let line = [[0.0, 0.0, 0.0], [wild, 0.0, 0.0], [2.0, 0.0, 0.0]];
+            let err = ReferencePath::resample(&line, 0.1, "feed").unwrap_err();
+            assert!(
+                err.to_string().contains("is not a finite number within"),
+                "{err}"
+            );
+        }
+        // Within the map's bounds, but more points than any lap.
+        let long = [[0.0, 0.0, 0.0], [90_000.0, 0.0, 0.0]];
+        let err = ReferencePath::resample(&long, 0.01, "feed").unwrap_err();
+        assert!(
+            err.to_string().contains("more than 1000000 points"),
+            "{err}"
+        );
     }
 
     #[test]

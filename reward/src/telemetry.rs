@@ -146,6 +146,52 @@ impl Telemetry {
         }
     }
 
+    /// The farthest a position may lie from the origin, metres: a TrackMania stadium is
+    /// 1.5 km across, a synthetic track a few hundred metres.
+    pub const MAX_POSITION: f32 = 100_000.0;
+    /// The fastest a car may go, km/h.
+    pub const MAX_SPEED: f32 = 5_000.0;
+
+    /// Why this frame cannot come from a car: a value not finite, a position or speed far
+    /// beyond any map, controls outside their ranges. `None` for a plausible frame.
+    pub fn implausible(&self) -> Option<String> {
+        let names = [
+            "speed", "distance", "x", "y", "z", "steer", "gas", "brake", "finished", "gear", "rpm",
+        ];
+        if let Some((name, value)) = names
+            .iter()
+            .zip(self.to_array())
+            .find(|(_, value)| !value.is_finite())
+        {
+            return Some(format!("{name} = {value} is not a finite number"));
+        }
+        let beyond = |value: f32, limit: f32| value.abs() > limit;
+        let position = [("x", self.x), ("y", self.y), ("z", self.z)];
+        if let Some((name, value)) = position
+            .into_iter()
+            .find(|&(_, v)| beyond(v, Self::MAX_POSITION))
+        {
+            return Some(format!(
+                "{name} = {value} m lies beyond ±{} m",
+                Self::MAX_POSITION
+            ));
+        }
+        if beyond(self.speed, Self::MAX_SPEED) {
+            return Some(format!(
+                "speed = {} km/h is beyond ±{} km/h",
+                self.speed,
+                Self::MAX_SPEED
+            ));
+        }
+        let controls = [("steer", self.steer, -1.0), ("gas", self.gas, 0.0)];
+        let unit = controls
+            .into_iter()
+            .chain([("brake", self.brake, 0.0), ("finished", self.finished, 0.0)])
+            // A hundredth of slack for a game's rounding.
+            .find(|&(_, v, low)| !(low - 0.01..=1.01).contains(&v));
+        unit.map(|(name, value, low)| format!("{name} = {value} lies outside [{low}, 1]"))
+    }
+
     pub fn is_finished(&self) -> bool {
         self.finished >= 0.5
     }
