@@ -7,7 +7,7 @@ use std::sync::atomic::Ordering;
 use anyhow::Context;
 use clap::Args;
 use env::{LiveRacing, RealTimeEnv};
-use learn::run_folder::write_atomically;
+use learn::run_folder::{write_atomically, write_private};
 use remote::{
     Credentials, Relay, RemoteConfig, WorkerEvent, WorkerSettings, generate_certificate, worker,
 };
@@ -148,14 +148,11 @@ fn write_certificate(dir: &Path, hosts: &[String]) -> anyhow::Result<()> {
             "{} exists: remove it to make new credentials",
             path.display()
         );
-        write_atomically(&path, text.as_bytes())?;
-        #[cfg(unix)]
         if secret {
-            use std::os::unix::fs::PermissionsExt;
-            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))?;
+            write_private(&path, text.as_bytes())?;
+        } else {
+            write_atomically(&path, text.as_bytes())?;
         }
-        #[cfg(not(unix))]
-        let _ = secret;
     }
     let names = ["localhost", "127.0.0.1"]
         .iter()

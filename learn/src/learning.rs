@@ -17,7 +17,8 @@ use crate::episode::Score;
 use crate::learner::{Learner, UpdateReport};
 use crate::memory::{ReplayMemory, Transition};
 use crate::run_folder::{
-    COUNTERS_KEY, LATEST_POLICY_FILE, LEARNER_FILE, LEARNER_KEY, MEMORY_FILE, UpdateStats,
+    CHECKPOINT_DIR, COUNTERS_KEY, LATEST_POLICY_FILE, LEARNER_FILE, LEARNER_KEY, MEMORY_FILE,
+    NEXT_CHECKPOINT_DIR, PREVIOUS_CHECKPOINT_DIR, UpdateStats, remove_folder, rename_synced,
 };
 
 /// Progress counters, saved in checkpoints.
@@ -97,9 +98,36 @@ impl Learning {
 
     /// Loads the run saved in this folder (its learner, memory and counters) to continue it;
     /// the learner must have the saved run's shapes. The budget and schedule stay this
-    /// config's.
+    /// config's. The set is `checkpoint/`, or — where a save was cut off between its renames
+    /// — the whole set it was putting in place, else the one it was replacing.
     pub fn resume(&mut self) -> Result<(), TrainError> {
-        let file = TensorFile::read(&self.dir.join(LEARNER_FILE))?;
+        let mut newest_error = None;
+        for set in [CHECKPOINT_DIR, NEXT_CHECKPOINT_DIR, PREVIOUS_CHECKPOINT_DIR] {
+            let folder = self.dir.join(set);
+            if set != CHECKPOINT_DIR && !folder.exists() {
+                continue;
+            }
+            match self.resume_from(&folder) {
+                Ok(()) if set == CHECKPOINT_DIR => return Ok(()),
+                Ok(()) => {
+                    tracing::warn!(
+                        "resumed from {} at env step {}: the last checkpoint was cut off",
+                        folder.display(),
+                        self.counters.env_steps
+                    );
+                    return Ok(());
+                }
+                Err(error) => {
+                    newest_error.get_or_insert(error);
+                }
+            }
+        }
+        Err(newest_error.expect("checkpoint/ was tried"))
+    }
+
+    /// [`Learning::resume`] from one checkpoint set.
+    fn resume_from(&mut self, set: &Path) -> Result<(), TrainError> {
+        let file = TensorFile::read(&set_file(set, LEARNER_FILE))?;
         let saved: LearnerConfig = parse_json(&file, LEARNER_KEY)?;
         let ours = self.learner.config();
         let shape = |c: &LearnerConfig| (c.algorithm, c.hidden.clone(), c.critics);
@@ -121,7 +149,7 @@ impl Learning {
         self.learner
             .load_state(&file.tensors)
             .map_err(|reason| file.mismatch(reason.0))?;
-        let memory = TensorFile::read(&self.dir.join(MEMORY_FILE))?;
+        let memory = TensorFile::read(&set_file(set, MEMORY_FILE))?;
         self.memory
             .load_state(&memory.tensors)
             .map_err(|reason| memory.mismatch(reason.0))?;
@@ -240,9 +268,25 @@ impl Learning {
         checkpoint::write(path, &self.learner.policy_state(), metadata)
     }
 
-    /// Writes the checkpoint: the latest actor, learner and memory, each atomically.
+    /// Writes the checkpoint: the latest actor, learner and memory as one set, written whole
+    /// into `checkpoint.next/` and then renamed to `checkpoint/`, so that a crash at any
+    /// point leaves a whole set to resume from.
     pub fn save(&self) -> Result<(), CheckpointError> {
-        self.write_policy(&self.dir.join(LATEST_POLICY_FILE))?;
+        let [set, next, previous] = [CHECKPOINT_DIR, NEXT_CHECKPOINT_DIR, PREVIOUS_CHECKPOINT_DIR]
+            .map(|name| self.dir.join(name));
+        remove_folder(&next)?;
+        self.write_set(&next)?;
+        remove_folder(&previous)?;
+        if set.exists() {
+            rename_synced(&set, &previous)?;
+        }
+        rename_synced(&next, &set)?;
+        Ok(remove_folder(&previous)?)
+    }
+
+    /// The latest actor, learner and memory into the folder `set`, each file atomically.
+    fn write_set(&self, set: &Path) -> Result<(), CheckpointError> {
+        self.write_policy(&set_file(set, LATEST_POLICY_FILE))?;
         let metadata = self.metadata_now();
         let mut learner_metadata = metadata.clone();
         learner_metadata.insert(
@@ -250,12 +294,17 @@ impl Learning {
             serde_json::to_string(self.learner.config()).expect("plain data"),
         );
         checkpoint::write(
-            &self.dir.join(LEARNER_FILE),
+            &set_file(set, LEARNER_FILE),
             &self.learner.state(),
             learner_metadata,
         )?;
-        checkpoint::write(&self.dir.join(MEMORY_FILE), &self.memory.state(), metadata)
+        checkpoint::write(&set_file(set, MEMORY_FILE), &self.memory.state(), metadata)
     }
+}
+
+/// The file of a checkpoint set named like `file` (`checkpoint/NAME`) in the folder `set`.
+fn set_file(set: &Path, file: &str) -> PathBuf {
+    set.join(Path::new(file).file_name().expect("a file name"))
 }
 
 /// A metadata entry parsed from JSON, or a clear error.

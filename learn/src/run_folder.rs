@@ -13,7 +13,9 @@
 //!   live.json             live runs: the loop's timing and what the worker drove
 //!   policy.safetensors    the best evaluation's actor (metadata: rtrl.policy, rtrl.config)
 //!   checkpoint/           the latest actor, learner (rtrl.learner) and replay memory, each
-//!                         with rtrl.counters
+//!                         with rtrl.counters: one set, written whole into checkpoint.next/
+//!                         and then renamed into place (the set it replaces goes to
+//!                         checkpoint.previous/ until then), so a crash leaves a whole set
 //! ```
 
 use std::fmt;
@@ -44,6 +46,11 @@ pub const LIVE_FILE: &str = "live.json";
 /// The best evaluated actor: what `rtrl run --policy RUN` drives.
 pub const POLICY_FILE: &str = "policy.safetensors";
 /// The checkpoint: the latest actor, learner and memory.
+pub const CHECKPOINT_DIR: &str = "checkpoint";
+/// Where the next checkpoint set is written whole before it is renamed to `checkpoint/`, and
+/// where the set it replaces waits meanwhile.
+pub const NEXT_CHECKPOINT_DIR: &str = "checkpoint.next";
+pub const PREVIOUS_CHECKPOINT_DIR: &str = "checkpoint.previous";
 pub const LATEST_POLICY_FILE: &str = "checkpoint/policy.safetensors";
 pub const LEARNER_FILE: &str = "checkpoint/learner.safetensors";
 pub const MEMORY_FILE: &str = "checkpoint/memory.safetensors";
@@ -84,6 +91,30 @@ fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> RunFolderError + '_ {
 /// crash leaves either the old file or the new one (and at worst a temporary file that names
 /// what it was for). Works on Windows, where a folder cannot be opened to sync it.
 pub fn write_atomically(path: &Path, contents: &[u8]) -> Result<(), RunFolderError> {
+    write_with(AtomicWriteFile::options(), path, contents)
+}
+
+/// [`write_atomically`] for keys and tokens: on Unix the file is the owner's alone (0600) from
+/// the moment its temporary file is created, never readable by others in between.
+pub fn write_private(path: &Path, contents: &[u8]) -> Result<(), RunFolderError> {
+    #[cfg(unix)]
+    let options = {
+        use atomic_write_file::unix::OpenOptionsExt as _;
+        use std::os::unix::fs::OpenOptionsExt as _;
+        let mut options = AtomicWriteFile::options();
+        options.preserve_mode(false).mode(0o600);
+        options
+    };
+    #[cfg(not(unix))]
+    let options = AtomicWriteFile::options();
+    write_with(options, path, contents)
+}
+
+fn write_with(
+    options: atomic_write_file::OpenOptions,
+    path: &Path,
+    contents: &[u8],
+) -> Result<(), RunFolderError> {
     let io = |source| RunFolderError::Io {
         path: path.into(),
         source,
@@ -91,9 +122,37 @@ pub fn write_atomically(path: &Path, contents: &[u8]) -> Result<(), RunFolderErr
     if let Some(folder) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         fs::create_dir_all(folder).map_err(io)?;
     }
-    let mut file = AtomicWriteFile::open(path).map_err(io)?;
+    let mut file = options.open(path).map_err(io)?;
     file.write_all(contents).map_err(io)?;
     file.commit().map_err(io)
+}
+
+/// Renames `from` to `to` (a file or a folder) and, on Unix, syncs the folder that holds them,
+/// so that the rename outlives a crash.
+pub fn rename_synced(from: &Path, to: &Path) -> Result<(), RunFolderError> {
+    let io = |source| RunFolderError::Io {
+        path: from.into(),
+        source,
+    };
+    fs::rename(from, to).map_err(io)?;
+    #[cfg(unix)]
+    if let Some(folder) = to.parent().filter(|p| !p.as_os_str().is_empty()) {
+        fs::File::open(folder)
+            .and_then(|f| f.sync_all())
+            .map_err(io)?;
+    }
+    Ok(())
+}
+
+/// Removes the folder `path` and what it holds, if it exists.
+pub fn remove_folder(path: &Path) -> Result<(), RunFolderError> {
+    match fs::remove_dir_all(path) {
+        Err(source) if source.kind() != std::io::ErrorKind::NotFound => Err(RunFolderError::Io {
+            path: path.into(),
+            source,
+        }),
+        _ => Ok(()),
+    }
 }
 
 /// `value` as pretty JSON in `path`, atomically.
@@ -407,6 +466,20 @@ impl RunLog {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(unix)]
+    #[test]
+    fn private_files_are_the_owners_alone_even_over_a_readable_one() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let token = dir.path().join("token");
+        std::fs::write(&token, "old\n").unwrap();
+        std::fs::set_permissions(&token, fs::Permissions::from_mode(0o644)).unwrap();
+        write_private(&token, b"secret\n").unwrap();
+        let mode = fs::metadata(&token).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600, "{mode:o}");
+        assert_eq!(fs::read_to_string(&token).unwrap(), "secret\n");
+    }
 
     fn episode(episode: u64, finished: bool, lap_time: Option<f64>) -> EpisodeReport {
         EpisodeReport {

@@ -188,3 +188,82 @@ fn a_resumed_run_makes_exactly_the_updates_of_the_uninterrupted_one() {
     let message = corrupt.err().unwrap().to_string();
     assert!(message.contains("truncated or corrupt"), "{message}");
 }
+
+/// Copies the files of the folder `from` into the (new) folder `to`.
+fn copy_folder(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+    }
+}
+
+#[test]
+fn a_checkpoint_cut_off_anywhere_leaves_a_whole_set_to_resume_from() {
+    let _turn = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let config = |steps| TrainConfig {
+        steps,
+        start_steps: 100,
+        checkpoint_every: 10_000,
+        eval_every: 1_000_000,
+        ..TrainConfig::default()
+    };
+    let run = tempfile::tempdir().unwrap();
+    let sets = tempfile::tempdir().unwrap();
+    let (at_400, at_600) = (sets.path().join("400"), sets.path().join("600"));
+    let mut first = trainer(run.path(), pendulum_config(vec![16]), &config(400));
+    first.run(&AtomicBool::new(false), |_| {}).unwrap();
+    drop(first);
+    copy_folder(&run.path().join("checkpoint"), &at_400);
+    let mut second = trainer(run.path(), pendulum_config(vec![16]), &config(600))
+        .resume()
+        .unwrap();
+    second.run(&AtomicBool::new(false), |_| {}).unwrap();
+    drop(second);
+    copy_folder(&run.path().join("checkpoint"), &at_600);
+    let only = |names: &[&str]| {
+        for name in ["checkpoint", "checkpoint.next", "checkpoint.previous"] {
+            let _ = std::fs::remove_dir_all(run.path().join(name));
+        }
+        for name in names {
+            std::fs::create_dir_all(run.path().join(name)).unwrap();
+        }
+    };
+    let resumed_at = || {
+        trainer(run.path(), pendulum_config(vec![16]), &config(800))
+            .resume()
+            .map(|t| t.counters().env_steps)
+    };
+    let learner = "learner.safetensors";
+
+    // Cut off while writing the next set: its learner is there, its memory not.
+    only(&["checkpoint.next"]);
+    copy_folder(&at_400, &run.path().join("checkpoint"));
+    std::fs::copy(
+        at_600.join(learner),
+        run.path().join("checkpoint.next").join(learner),
+    )
+    .unwrap();
+    assert_eq!(resumed_at().unwrap(), 400);
+
+    // Cut off between the renames: the old set moved aside, the new one not yet in place.
+    only(&[]);
+    copy_folder(&at_400, &run.path().join("checkpoint.previous"));
+    copy_folder(&at_600, &run.path().join("checkpoint.next"));
+    assert_eq!(resumed_at().unwrap(), 600);
+
+    // What writing the files in place one by one left when cut off after the learner: a
+    // checkpoint no run can continue. Saves no longer leave it; resuming still refuses it.
+    only(&[]);
+    copy_folder(&at_400, &run.path().join("checkpoint"));
+    std::fs::copy(
+        at_600.join(learner),
+        run.path().join("checkpoint").join(learner),
+    )
+    .unwrap();
+    let message = resumed_at().err().unwrap().to_string();
+    assert!(
+        message.contains("the checkpoint is from two runs"),
+        "{message}"
+    );
+}
