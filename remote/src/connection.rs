@@ -48,10 +48,10 @@ impl Credentials {
     /// The token (`RTRL_TOKEN`, else `token_file`) and the transport of `config`: TLS with its
     /// `cert` (and `key` for the relay), or plain text when `insecure`.
     pub fn load(config: &RemoteConfig, insecure: bool, serving: bool) -> Result<Self, RemoteError> {
-        let token = match std::env::var(TOKEN_VARIABLE) {
-            Ok(token) => token,
+        let (token, source) = match std::env::var(TOKEN_VARIABLE) {
+            Ok(token) => (token, TOKEN_VARIABLE.to_owned()),
             Err(_) => match &config.token_file {
-                Some(path) => read(path)?,
+                Some(path) => (read(path)?, path.display().to_string()),
                 None => {
                     return Err(RemoteError::Setup(format!(
                         "no token: set [remote] token_file (or --token-file) or {TOKEN_VARIABLE}; \
@@ -62,9 +62,11 @@ impl Credentials {
         };
         let token = token.trim().to_owned();
         if token.len() < 16 || !token.bytes().all(|b| b.is_ascii_graphic()) {
-            return Err(RemoteError::Setup(
-                "the token must be at least 16 printable characters without spaces".into(),
-            ));
+            return Err(RemoteError::Setup(format!(
+                "the token from {source} must be at least 16 printable characters without \
+                 spaces (it has {})",
+                token.len()
+            )));
         }
         let transport = if insecure {
             Transport::Insecure
