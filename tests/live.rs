@@ -391,12 +391,7 @@ fn ctrl_c_during_a_live_lap_ends_it_and_lets_every_key_go() {
     while newest_frame(&mut stream).gas != 1.0 {
         assert!(Instant::now() < deadline, "the policy never pressed gas");
     }
-    let interrupted = Command::new("kill")
-        .args(["-INT", &driving.0.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(interrupted.success());
-    let status = driving.0.wait().expect("rtrl run exits");
+    let status = driving.interrupt();
     let mut stderr = String::new();
     let mut stdout = String::new();
     driving

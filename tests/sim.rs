@@ -567,12 +567,7 @@ fn ctrl_c_on_rtrl_keys_lets_every_key_go() {
         return;
     };
     let (_sim, mut stream, mut keys) = oval_window_with_rtrl_keys_holding_gas_and_left();
-    let interrupted = Command::new("kill")
-        .args(["-INT", &keys.0.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(interrupted.success());
-    let status = keys.0.wait().expect("rtrl keys exits");
+    let status = keys.interrupt();
     assert!(status.success(), "{status:?}");
     std::thread::sleep(Duration::from_millis(200));
     let after = newest_frame(&mut stream);

@@ -92,6 +92,18 @@ pub fn take_display() -> Option<std::sync::MutexGuard<'static, ()>> {
 /// A child process killed (by PID) and reaped when the test ends, pass or fail.
 pub struct Running(pub Child);
 
+impl Running {
+    /// Sends it SIGINT, as Ctrl-C does, and waits for it to exit.
+    pub fn interrupt(&mut self) -> std::process::ExitStatus {
+        let sent = Command::new("kill")
+            .args(["-INT", &self.0.id().to_string()])
+            .status()
+            .expect("run kill");
+        assert!(sent.success());
+        self.0.wait().expect("the interrupted process exits")
+    }
+}
+
 impl Drop for Running {
     fn drop(&mut self) {
         let _ = self.0.kill();
