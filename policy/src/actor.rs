@@ -108,6 +108,18 @@ fn layers(shape: &PolicyShape) -> Vec<Layer> {
     layers
 }
 
+/// How many weights and biases an actor of `shape` has; the shape's dimensions are bounded
+/// ([`PolicyShape::validate`]), so nothing here overflows.
+pub(crate) fn parameters(shape: &PolicyShape) -> usize {
+    layers(shape)
+        .iter()
+        .map(|layer| {
+            let (weight, bias) = layer.tensor_shapes();
+            weight.iter().product::<usize>() + bias.iter().product::<usize>()
+        })
+        .sum()
+}
+
 /// Weights for an untrained actor of `shape`, each uniform in ±1/√fan_in as libtorch
 /// initialises its layers: what `rtrl bench` infers and broadcasts.
 pub fn untrained_weights(

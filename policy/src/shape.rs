@@ -110,8 +110,36 @@ impl PolicyShape {
         }
     }
 
-    /// The shape's own consistency: a valid CNN that fits its images.
+    /// The largest actor built from a shape: 50 million parameters (200 MB of f32; rtrl's
+    /// default lidar actor has 88 thousand, its CNN actor 1.4 million).
+    pub const MAX_PARAMETERS: usize = 50_000_000;
+
+    /// The shape's own consistency — a valid CNN that fits its images, positive widths — and
+    /// its size: every dimension within bounds no actor needs to pass, and at most
+    /// [`Self::MAX_PARAMETERS`] parameters, checked before anything is allocated.
     pub fn validate(&self) -> Result<(), ShapeError> {
+        let within = |value: i64, most: i64| (1..=most).contains(&value);
+        let bounded = within(self.observation_dim as i64, 1 << 20)
+            && within(self.action_dim as i64, 256)
+            && self.hidden.len() <= 16
+            && self.cnn.channels.len() <= 16
+            && self.cnn.channels.iter().all(|&c| within(c, 4096))
+            && self.cnn.kernels.iter().all(|&k| within(k, 64))
+            && self
+                .images
+                .is_none_or(|i| within(i.depth as i64, 64) && within(i.side as i64, 1024));
+        if !bounded {
+            return Err(ShapeError(format!(
+                "an actor of {} floats, images {:?}, {} actions, hidden {:?} and CNN {:?} / {:?} \
+                 is out of bounds",
+                self.observation_dim,
+                self.images,
+                self.action_dim,
+                self.hidden,
+                self.cnn.channels,
+                self.cnn.kernels
+            )));
+        }
         self.cnn.validate()?;
         if let Some(images) = self.images
             && self.cnn.output_side(images.side).is_none()
@@ -121,10 +149,22 @@ impl PolicyShape {
                 self.cnn.kernels, images.side
             )));
         }
-        if self.hidden.iter().any(|&width| width <= 0) {
+        if self
+            .hidden
+            .iter()
+            .any(|&width| !(1..=1 << 16).contains(&width))
+        {
             return Err(ShapeError(format!(
-                "hidden widths {:?} must be positive",
+                "hidden widths {:?} must lie in 1 … 65536",
                 self.hidden
+            )));
+        }
+        let parameters = crate::actor::parameters(self);
+        if parameters > Self::MAX_PARAMETERS {
+            return Err(ShapeError(format!(
+                "an actor of hidden {:?} has {parameters} parameters, more than {}",
+                self.hidden,
+                Self::MAX_PARAMETERS
             )));
         }
         Ok(())

@@ -87,6 +87,10 @@ pub fn decode(
             kernels: shape.cnn_kernels.clone(),
         },
     };
+    // The architecture first: nothing is decoded for a shape no actor can have.
+    policy
+        .validate()
+        .map_err(|e| fail(format!("its shape: {}", e.0)))?;
     let mut tensors = HashMap::new();
     for tensor in &weights.tensors {
         let len = tensor
@@ -99,7 +103,7 @@ pub fn decode(
                     tensor.name, tensor.shape
                 ))
             })?;
-        if tensor.data.len() as i64 != len * 4 {
+        if len.checked_mul(4) != Some(tensor.data.len() as i64) {
             return Err(fail(format!(
                 "{} has {} bytes for shape {:?}",
                 tensor.name,
@@ -144,4 +148,52 @@ pub fn policy(
     shape.validate().map_err(|e| RemoteError::Shape(e.0))?;
     Policy::from_weights(shape, &tensors)
         .map_err(|reason| RemoteError::Weights(format!("version {}: {reason}", weights.version)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The broadcast of an untrained lidar actor (83 floats, 3 actions, `hidden`).
+    fn broadcast(hidden: Vec<i64>) -> proto::Weights {
+        let shape = PolicyShape {
+            observation_dim: 83,
+            images: None,
+            action_dim: 3,
+            hidden: vec![8],
+            cnn: CnnShape::default(),
+        };
+        let mut rng = rand::rng();
+        let tensors = policy::untrained_weights(&shape, &mut rng).unwrap();
+        let mut weights = encode(
+            1,
+            1,
+            &shape,
+            &tensors.into_iter().collect::<Vec<_>>(),
+            (0, 0),
+        );
+        weights.shape.as_mut().unwrap().hidden = hidden;
+        weights
+    }
+
+    #[test]
+    fn hostile_shapes_are_refused_before_anything_is_built() {
+        let space = ObservationSpace::floats(&[("speed", 1), ("lidar", 76), ("actions", 6)]);
+        assert!(policy(&broadcast(vec![8]), &space, 3).is_ok());
+        for (hidden, reason) in [
+            (vec![-1], "hidden widths [-1] must lie in 1 … 65536"),
+            (vec![1 << 40], "must lie in 1 … 65536"),
+            (vec![1 << 16; 16], "parameters, more than 50000000"),
+            (vec![8; 17], "is out of bounds"),
+        ] {
+            let error = policy(&broadcast(hidden.clone()), &space, 3).unwrap_err();
+            assert!(error.to_string().contains(reason), "{hidden:?}: {error}");
+        }
+        // A tensor whose byte count overflows i64 once multiplied by 4, sent with no bytes.
+        let mut overflowing = broadcast(vec![8]);
+        overflowing.tensors[0].shape = vec![1 << 31, 1 << 31];
+        overflowing.tensors[0].data.clear();
+        let error = decode(&overflowing).unwrap_err();
+        assert!(error.to_string().contains("0 bytes for shape"), "{error}");
+    }
 }
