@@ -22,6 +22,11 @@ pub enum CheckpointError {
     File(#[from] TensorFileError),
     #[error(transparent)]
     Write(#[from] RunFolderError),
+    #[error(
+        "the networks diverged: {0} is not finite at update {1}; nothing of it was saved or \
+         published (the last checkpoint is still there to resume from)"
+    )]
+    Diverged(String, u64),
 }
 
 /// Saved state (of networks, optimisers or the memory) that does not fit what loads it: the

@@ -268,10 +268,26 @@ impl Learning {
         checkpoint::write(path, &self.learner.policy_state(), metadata)
     }
 
+    /// Refuses networks that diverged: the first tensor of `state` (the actor's, or every
+    /// network's) holding a NaN or an infinity.
+    pub fn check_finite(&self, state: &[(String, tch::Tensor)]) -> Result<(), CheckpointError> {
+        match state
+            .iter()
+            .find(|(_, tensor)| !bool::try_from(tensor.isfinite().all()).unwrap_or(false))
+        {
+            Some((name, _)) => Err(CheckpointError::Diverged(
+                name.clone(),
+                self.counters.updates,
+            )),
+            None => Ok(()),
+        }
+    }
+
     /// Writes the checkpoint: the latest actor, learner and memory as one set, written whole
     /// into `checkpoint.next/` and then renamed to `checkpoint/`, so that a crash at any
     /// point leaves a whole set to resume from.
     pub fn save(&self) -> Result<(), CheckpointError> {
+        self.check_finite(&self.learner.state())?;
         let [set, next, previous] = [CHECKPOINT_DIR, NEXT_CHECKPOINT_DIR, PREVIOUS_CHECKPOINT_DIR]
             .map(|name| self.dir.join(name));
         remove_folder(&next)?;

@@ -267,3 +267,32 @@ fn a_checkpoint_cut_off_anywhere_leaves_a_whole_set_to_resume_from() {
         "{message}"
     );
 }
+
+#[test]
+fn networks_that_diverged_are_never_checkpointed() {
+    let _turn = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let config = TrainConfig {
+        steps: 200,
+        start_steps: 100,
+        eval_every: 1_000_000,
+        ..TrainConfig::default()
+    };
+    let run = tempfile::tempdir().unwrap();
+    let mut trainer = trainer(run.path(), pendulum_config(vec![16]), &config);
+    trainer.run(&AtomicBool::new(false), |_| {}).unwrap();
+    let saved = std::fs::read(run.path().join("checkpoint/learner.safetensors")).unwrap();
+    let (name, mut weight) = trainer.learner().policy_state().remove(0);
+    tch::no_grad(|| weight.get(0).fill_(f64::NAN));
+    let message = trainer.save().unwrap_err().to_string();
+    assert!(
+        message.contains(&format!(
+            "the networks diverged: actor.{name} is not finite"
+        )),
+        "{message}"
+    );
+    assert_eq!(
+        std::fs::read(run.path().join("checkpoint/learner.safetensors")).unwrap(),
+        saved,
+        "the last checkpoint is kept"
+    );
+}

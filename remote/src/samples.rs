@@ -255,13 +255,26 @@ pub struct SampleDecoder {
     action_dim: usize,
 }
 
+/// What one batch may hold: no worker sends more, and a hostile one must not make the trainer
+/// allocate more (an image step without frames rebuilds a whole stack from a few bytes).
+pub const MAX_BATCH_STEPS: usize = 100_000;
+pub const MAX_DECODED_BYTES: usize = 1 << 30;
+pub const MAX_WORKER_NAME: usize = 64;
+/// Bounds of a step's values: far beyond what an env gives, short of what f32 cannot hold.
+const MAX_REWARD: f64 = 1e6;
+const MAX_FLOAT: f32 = 1e6;
+const MAX_DELAY: u32 = 1_000;
+
 impl SampleDecoder {
     pub fn new(input: InputShape, action_dim: usize) -> Self {
         Self { input, action_dim }
     }
 
-    /// Every run of the batch, or the first thing wrong with it (nothing is half-decoded).
+    /// Every run of the batch, or the first thing wrong with it (nothing is half-decoded):
+    /// its size is checked before anything is allocated, and every value against what an env
+    /// can give.
     pub fn decode(&self, batch: &proto::SampleBatch) -> Result<Vec<Run>, RemoteError> {
+        self.check_size(batch).map_err(RemoteError::Samples)?;
         batch
             .segments
             .iter()
@@ -271,6 +284,49 @@ impl SampleDecoder {
                     .map_err(|e| RemoteError::Samples(format!("segment {k}: {e}")))
             })
             .collect()
+    }
+
+    /// The batch's steps, decoded bytes, worker name and episode summaries within bounds.
+    fn check_size(&self, batch: &proto::SampleBatch) -> Result<(), String> {
+        if batch.worker.len() > MAX_WORKER_NAME {
+            return Err(format!(
+                "a worker name of {} bytes (at most {MAX_WORKER_NAME})",
+                batch.worker.len()
+            ));
+        }
+        let observations: usize = batch.segments.iter().map(|s| 1 + s.steps.len()).sum();
+        let observation_bytes = 4 * self.input.floats + self.input.images.map_or(0, |i| i.len());
+        if observations > MAX_BATCH_STEPS
+            || observations.saturating_mul(observation_bytes) > MAX_DECODED_BYTES
+        {
+            return Err(format!(
+                "{observations} observations of {observation_bytes} bytes (at most \
+                 {MAX_BATCH_STEPS} and {MAX_DECODED_BYTES} bytes a batch)"
+            ));
+        }
+        let ends = batch
+            .segments
+            .iter()
+            .flat_map(|s| &s.steps)
+            .filter(|step| step.end)
+            .count();
+        if batch.episodes.len() > ends {
+            return Err(format!(
+                "{} episode summaries for {ends} episode ends",
+                batch.episodes.len()
+            ));
+        }
+        let plausible = |e: &proto::EpisodeSummary| {
+            e.episode_return.abs() <= MAX_REWARD * f64::from(e.length.max(1))
+                && e.lap_time.is_none_or(|t| (0.0..1e6).contains(&t))
+        };
+        if let Some(episode) = batch.episodes.iter().find(|e| !plausible(e)) {
+            return Err(format!(
+                "episode {}: return {} over {} steps, lap time {:?}",
+                episode.episode, episode.episode_return, episode.length, episode.lap_time
+            ));
+        }
+        Ok(())
     }
 
     fn decode_segment(&self, segment: &proto::Segment) -> Result<Run, String> {
@@ -286,8 +342,27 @@ impl SampleDecoder {
                     self.action_dim
                 )));
             }
-            if !step.reward.is_finite() || step.action.iter().any(|a| !a.is_finite()) {
-                return Err(fail("a reward or action is not finite".into()));
+            // A reward that f32 turns into infinity, an action no policy makes: NaN losses.
+            if !within(step.reward, MAX_REWARD) {
+                return Err(fail(format!(
+                    "reward {:?} is not a number within ±{MAX_REWARD:?}",
+                    step.reward
+                )));
+            }
+            if let Some(a) = step.action.iter().find(|&&a| !within(a.into(), 1.0)) {
+                return Err(fail(format!("action component {a:?} lies outside [-1, 1]")));
+            }
+            if step.terminal && !step.end {
+                return Err(fail("terminal, but not the end of its episode".into()));
+            }
+            if let Some(d) = step
+                .delays
+                .filter(|d| d.omega.max(d.alpha).max(d.kappa) > MAX_DELAY)
+            {
+                return Err(fail(format!(
+                    "delays ω {}, α {}, κ {} beyond {MAX_DELAY} steps",
+                    d.omega, d.alpha, d.kappa
+                )));
             }
             let previous = steps.last().map_or(&first, |s| &s.next);
             let next = step.next.as_ref().ok_or_else(|| fail("no next".into()))?;
@@ -322,8 +397,14 @@ impl SampleDecoder {
                 self.input.floats
             ));
         }
-        if observation.floats.iter().any(|x| !x.is_finite()) {
-            return Err("an observation float is not finite".into());
+        if let Some(x) = observation
+            .floats
+            .iter()
+            .find(|&&x| !within(x.into(), MAX_FLOAT.into()))
+        {
+            return Err(format!(
+                "observation float {x:?} is not a number within ±{MAX_FLOAT:?}"
+            ));
         }
         let images = match self.input.images {
             None if observation.frames.is_empty() => None,
@@ -358,6 +439,11 @@ impl SampleDecoder {
             images,
         })
     }
+}
+
+/// |value| ≤ bound, false for NaN.
+fn within(value: f64, bound: f64) -> bool {
+    value.abs() <= bound
 }
 
 /// A grey PNG of `side × side`, or why not; the size is checked before the pixels are read.
@@ -490,5 +576,95 @@ mod tests {
         let mut garbage = batch;
         garbage.segments[0].first.as_mut().unwrap().frames = vec![vec![7; 40]; 4];
         assert!(images.decode(&garbage).is_err());
+    }
+
+    /// A batch of one 3-float step, as `w` sends it.
+    fn one_step_batch() -> proto::SampleBatch {
+        let mut encoder = SampleEncoder::new("w", None, false);
+        let floats = |v: f32| Observation {
+            floats: vec![v; 3],
+            images: None,
+        };
+        encoder.start(&floats(0.0)).unwrap();
+        encoder.push(&step(floats(1.0))).unwrap();
+        encoder.take_batch(0, None).unwrap().unwrap()
+    }
+
+    #[test]
+    fn values_no_env_gives_and_sizes_no_worker_sends_are_refused_before_decoding() {
+        let decoder = SampleDecoder::new(InputShape::floats(3), 2);
+        assert!(decoder.decode(&one_step_batch()).is_ok());
+        type Spoil = fn(&mut proto::SampleBatch);
+        let cases: [(Spoil, &str); 8] = [
+            (
+                |b| b.segments[0].steps[0].reward = 1e300,
+                "reward 1e300 is not a number within",
+            ),
+            (
+                |b| b.segments[0].steps[0].action[0] = 2.0,
+                "action component 2.0 lies outside [-1, 1]",
+            ),
+            (
+                |b| {
+                    let step = &mut b.segments[0].steps[0];
+                    (step.terminal, step.end) = (true, false);
+                },
+                "terminal, but not the end of its episode",
+            ),
+            (
+                |b| {
+                    b.segments[0].steps[0].delays = Some(proto::Delays {
+                        omega: 5_000,
+                        alpha: 1,
+                        kappa: 0,
+                    })
+                },
+                "beyond 1000 steps",
+            ),
+            (
+                |b| b.segments[0].steps[0].next.as_mut().unwrap().floats[1] = 1e30,
+                "is not a number within",
+            ),
+            (
+                |b| b.worker = "w".repeat(31 << 20),
+                "a worker name of 32505856 bytes",
+            ),
+            (
+                |b| b.episodes = vec![proto::EpisodeSummary::default(); 10],
+                "10 episode summaries for 0 episode ends",
+            ),
+            (
+                |b| {
+                    let step = b.segments[0].steps[0].clone();
+                    b.segments[0].steps = vec![step; MAX_BATCH_STEPS];
+                },
+                "100001 observations",
+            ),
+        ];
+        for (spoil, reason) in cases {
+            let mut batch = one_step_batch();
+            spoil(&mut batch);
+            let error = decoder.decode(&batch).unwrap_err().to_string();
+            assert!(error.contains(reason), "{reason}: {error}");
+        }
+        // Frame-less image steps: a few bytes each on the wire, a whole stack each decoded.
+        let stacks = SampleDecoder::new(
+            InputShape {
+                floats: 3,
+                images: Some(ImageShape {
+                    depth: 4,
+                    side: 256,
+                }),
+            },
+            2,
+        );
+        let mut batch = one_step_batch();
+        let step = batch.segments[0].steps[0].clone();
+        batch.segments[0].steps = vec![step; 5_000];
+        let error = stacks.decode(&batch).unwrap_err().to_string();
+        assert!(
+            error.contains("5001 observations of 262156 bytes"),
+            "{error}"
+        );
     }
 }

@@ -103,7 +103,7 @@ impl RemoteTrainer {
         runtime.spawn(publish(self.settings.clone(), published, status));
         let publish_every = self.settings.config.publish_every as u64;
         if self.learning.counters().updates > 0 {
-            self.publish(&newest, &mut on_event);
+            self.publish(&newest, &mut on_event)?;
         }
         let session = Instant::now();
         let wall_before = self.learning.counters().wall_seconds;
@@ -132,7 +132,7 @@ impl RemoteTrainer {
             if counters.updates / publish_every > published_before
                 || (counters.updates > 0 && newest.borrow().is_none())
             {
-                self.publish(&newest, &mut on_event);
+                self.publish(&newest, &mut on_event)?;
             }
             let counters = self.learning.counters();
             if counters.env_steps >= counters.next_checkpoint {
@@ -142,7 +142,7 @@ impl RemoteTrainer {
             }
         }
         self.checkpoint(&mut on_event)?;
-        self.publish(&newest, &mut on_event);
+        self.publish(&newest, &mut on_event)?;
         // The last weights get a moment to reach the relay.
         std::thread::sleep(Duration::from_millis(300));
         runtime.shutdown_timeout(Duration::from_secs(1));
@@ -206,23 +206,27 @@ impl RemoteTrainer {
         }
     }
 
-    /// Hands the actor to the publishing task (which sends the newest it has).
+    /// Hands the actor to the publishing task (which sends the newest it has); an actor that
+    /// diverged is never published.
     fn publish(
         &self,
         newest: &watch::Sender<Option<Arc<Weights>>>,
         on_event: &mut impl FnMut(TrainerEvent<'_>),
-    ) {
+    ) -> Result<(), RemoteError> {
         let counters = self.learning.counters();
         let version = counters.updates.max(1);
+        let actor = self.learning.learner().policy_state();
+        self.learning.check_finite(&actor)?;
         let weights = weights::encode(
             self.run,
             version,
             self.learning.policy_shape(),
-            &weights::from_tensors(&self.learning.learner().policy_state()),
+            &weights::from_tensors(&actor),
             (counters.updates, counters.env_steps),
         );
         newest.send_replace(Some(Arc::new(weights)));
         on_event(TrainerEvent::Published(version));
+        Ok(())
     }
 
     fn checkpoint(&self, on_event: &mut impl FnMut(TrainerEvent<'_>)) -> Result<(), RemoteError> {
