@@ -446,9 +446,16 @@ fn within(value: f64, bound: f64) -> bool {
     value.abs() <= bound
 }
 
-/// A grey PNG of `side × side`, or why not; the size is checked before the pixels are read.
+/// A grey PNG of `side × side`, or why not; the size is checked before the pixels are read,
+/// and what the decoder may allocate on the way (a compressed colour profile, which `png`
+/// then drops) is bounded by a frame's worth, not the 512 MiB of `image`'s default.
 fn decode_png(side: usize, bytes: &[u8]) -> Result<Vec<u8>, String> {
-    let reader = ImageReader::with_format(Cursor::new(bytes), image::ImageFormat::Png);
+    let mut reader = ImageReader::with_format(Cursor::new(bytes), image::ImageFormat::Png);
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(side as u32);
+    limits.max_image_height = Some(side as u32);
+    limits.max_alloc = Some(4 * (side * side) as u64 + (64 << 10));
+    reader.limits(limits);
     let decoder = reader.into_decoder().map_err(|e| format!("a frame: {e}"))?;
     let (width, height) = image::ImageDecoder::dimensions(&decoder);
     if (width as usize, height as usize) != (side, side) {
