@@ -267,6 +267,66 @@ fn workers_and_the_relay_killed_and_restarted_are_rejoined() {
     }
 }
 
+/// The `env_steps` of the checkpoint in `run`.
+fn checkpoint_steps(run: &Path) -> u64 {
+    let file =
+        learn::TensorFile::read(&run.join("checkpoint/learner.safetensors")).expect("a checkpoint");
+    let counters: serde_json::Value =
+        serde_json::from_str(file.metadata("rtrl.counters").unwrap()).unwrap();
+    counters["env_steps"].as_u64().unwrap()
+}
+
+#[test]
+fn a_trainer_stopped_by_a_relay_that_refuses_it_saves_what_it_learnt() {
+    let _turn = take_turn();
+    let dir = tempfile::tempdir().unwrap();
+    // Checkpoints only at the end: whatever the trainer learns, its one chance to keep it is
+    // the save when it stops.
+    let config = setup(dir.path(), "");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &config,
+        text.replace("checkpoint_every = 2000", "checkpoint_every = 100000"),
+    )
+    .unwrap();
+    let (mut relay, port) = start_relay(&config, None);
+    let run = dir.path().join("run");
+    let mut trainer = start_trainer(&config, port, &run);
+    let mut worker = start_worker(&config, port, "w", "31");
+    worker.wait_for(" in use (", Duration::from_secs(120));
+    // The relay comes back with another token: the trainer's reconnection is refused, which no
+    // backoff cures.
+    relay.kill();
+    let wrong = dir.path().join("other-token");
+    std::fs::write(&wrong, "0123456789abcdef0123456789abcdef\n").unwrap();
+    let listen = format!("127.0.0.1:{port}");
+    let other = Spawned::start(&[
+        "--config",
+        &config,
+        "serve",
+        "--listen",
+        &listen,
+        "--token-file",
+        wrong.to_str().unwrap(),
+    ]);
+    other.wait_for("relay on", Duration::from_secs(20));
+    let status = trainer.wait(Duration::from_secs(60));
+    assert!(!status.success(), "{:#?}", trainer.lines());
+    let learnt: u64 = episodes(&run)
+        .iter()
+        .map(|e| e["env_steps"].as_u64().unwrap())
+        .max()
+        .expect("episodes learnt from");
+    assert!(
+        checkpoint_steps(&run) >= learnt,
+        "checkpoint at {} steps, {learnt} learnt: {:#?}",
+        checkpoint_steps(&run),
+        trainer.lines()
+    );
+    // The worker is refused by the new relay too (it stops on that, or is stopped here).
+    worker.kill();
+}
+
 #[test]
 fn a_client_with_a_wrong_token_is_refused() {
     let dir = tempfile::tempdir().unwrap();

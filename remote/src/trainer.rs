@@ -117,7 +117,11 @@ impl RemoteTrainer {
                 match status {
                     Status::Connected => on_event(TrainerEvent::Connected),
                     Status::Disconnected(reason) => on_event(TrainerEvent::Disconnected(&reason)),
-                    Status::Fatal(error) => return Err(error),
+                    // What was learnt is saved before the run stops on the error.
+                    Status::Fatal(error) => {
+                        self.checkpoint(&mut on_event)?;
+                        return Err(error);
+                    }
                 }
             }
             let wait = runtime.block_on(async {
