@@ -281,8 +281,9 @@ fn networks_that_diverged_are_never_checkpointed() {
     let mut trainer = trainer(run.path(), pendulum_config(vec![16]), &config);
     trainer.run(&AtomicBool::new(false), |_| {}).unwrap();
     let saved = std::fs::read(run.path().join("checkpoint/learner.safetensors")).unwrap();
-    let (name, mut weight) = trainer.learner().policy_state().remove(0);
-    tch::no_grad(|| weight.get(0).fill_(f64::NAN));
+    let (name, weight) = trainer.learner().policy_state().remove(0);
+    // The actor's first weight row poisoned in place (the tensor shares the network's storage).
+    let _ = tch::no_grad(|| weight.get(0).fill_(f64::NAN));
     let message = trainer.save().unwrap_err().to_string();
     assert!(
         message.contains(&format!(
