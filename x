@@ -13,11 +13,13 @@ TORCH_VERSION=2.13.0
 CACHE_DIR=${RTRL_CACHE_DIR:-$HOME/.cache/rtrl}
 VENV=$CACHE_DIR/venv-torch-$TORCH_VERSION
 # What xcap (window capture), enigo/x11rb (keys), minifb (the sim window) and
-# bindgen need to build, plus Xvfb and an EWMH window manager for the live tests.
+# bindgen need to build, Xvfb and an EWMH window manager for the live tests, and the NATS
+# server of remote training (`rtrl serve` runs it).
 APT_PACKAGES=(pkg-config libclang-dev libxcb1-dev libxcb-shm0-dev libxcb-randr0-dev
   libgbm-dev libpipewire-0.3-dev libwayland-dev libegl-dev libxkbcommon-dev
   xvfb xauth openbox x11-utils xdotool fonts-dejavu-core
-  gcc-mingw-w64-x86-64 wine64)
+  gcc-mingw-w64-x86-64 wine64
+  nats-server)
 # The Windows program: cross-compiled for this target (MinGW links it; ring's C too) and
 # tested under Wine.
 WINDOWS_TARGET=x86_64-pc-windows-gnu

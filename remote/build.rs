@@ -9,7 +9,7 @@ fn main() {
     println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     let descriptors =
         protox::compile(["rtrl.proto"], ["proto"]).expect("proto/rtrl.proto compiles");
-    tonic_prost_build::configure()
+    prost_build::Config::new()
         .compile_fds(descriptors)
         .expect("the protocol's Rust code is generated");
 }

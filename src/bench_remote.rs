@@ -1,22 +1,29 @@
-//! `rtrl bench --remote`: remote training's transport on loopback, through a relay in this
-//! process with TLS and a token as in production — samples per second from workers to the
-//! trainer (encoded on the worker, decoded on the trainer) and the latency of a weight
-//! broadcast, for the lidar and the image pipeline.
+//! `rtrl bench --remote`: remote training's transport on loopback, through a NATS server run
+//! by this binary's `rtrl serve` with TLS and a token per role as in production — samples per
+//! second from workers to the trainer (encoded on the worker, stored by the stream, consumed
+//! and decoded by the trainer) and the latency of a weight broadcast, for the lidar and the
+//! image pipeline.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
+use async_nats::jetstream;
 use env::sim::RacingSettings;
 use env::{Env, Pipeline, SimEnv};
 use learn::LearnerConfig;
+use learn::run_folder::write_private;
 use policy::{InputShape, PolicyShape};
-use remote::connection::{self, Client, Credentials, Transport};
-use remote::proto::{PullRequest, Role, SampleBatch, WatchRequest};
+use prost::Message;
+use remote::nats::{self, Connection};
+use remote::proto::{SampleBatch, Weights};
 use remote::samples::OwnedStep;
 use remote::{
-    RelayHandle, RemoteConfig, SampleDecoder, SampleEncoder, generate_certificate, weights,
+    Credentials, RemoteConfig, Role, SampleDecoder, SampleEncoder, Transport, generate_credentials,
+    weights,
 };
 use serde_json::json;
+use tokio_stream::StreamExt;
 use tracks::Autopilot;
 
 use crate::config::Config;
@@ -26,18 +33,99 @@ const WORKERS: usize = 2;
 /// Weight broadcasts timed.
 const BROADCASTS: usize = 20;
 
-pub fn run(config: &Config, json_output: bool) -> anyhow::Result<()> {
-    let (certificate, key, token) = generate_certificate(&[])?;
-    let credentials = Credentials {
-        token,
-        transport: Transport::Tls {
+/// `rtrl serve` of this binary on a free loopback port, with fresh credentials and store in a
+/// temporary folder; killed when dropped.
+struct Server {
+    process: std::process::Child,
+    address: String,
+    certificate: std::path::PathBuf,
+    tokens: remote::nats::Tokens,
+    _dir: tempfile::TempDir,
+}
+
+impl Server {
+    fn start(remote: &RemoteConfig) -> anyhow::Result<Self> {
+        let dir = tempfile::tempdir()?;
+        let generated = generate_credentials(&[])?;
+        let file = |name: &str, text: &str| -> anyhow::Result<std::path::PathBuf> {
+            let path = dir.path().join(name);
+            write_private(&path, text.as_bytes())?;
+            Ok(path)
+        };
+        let certificate = file("server.crt", &generated.certificate)?;
+        let key = file("server.key", &generated.key)?;
+        let worker = file("worker.token", &generated.tokens.worker)?;
+        let trainer = file("trainer.token", &generated.tokens.trainer)?;
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port();
+        let listen = format!("127.0.0.1:{port}");
+        let config = dir.path().join("bench.toml");
+        std::fs::write(
+            &config,
+            format!(
+                "[remote]\nmax_message_bytes = {}\nqueue_bytes = {}\n",
+                remote.max_message_bytes, remote.queue_bytes
+            ),
+        )?;
+        let mut command = std::process::Command::new(std::env::current_exe()?);
+        command.arg("--config").arg(&config).arg("serve");
+        command
+            .args(["--listen", &listen])
+            .arg("--cert")
+            .arg(&certificate);
+        command.arg("--key").arg(&key);
+        command.arg("--worker-token-file").arg(&worker);
+        command.arg("--trainer-token-file").arg(&trainer);
+        command.arg("--store").arg(dir.path().join("store"));
+        let process = command
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .context("starting rtrl serve")?;
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while std::net::TcpStream::connect(&listen).is_err() {
+            anyhow::ensure!(
+                Instant::now() < deadline,
+                "rtrl serve did not listen on {listen} within 20 s (is nats-server installed?)"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        Ok(Self {
+            process,
+            address: format!("localhost:{port}"),
             certificate,
-            key: Some(key),
-        },
-    };
+            tokens: generated.tokens,
+            _dir: dir,
+        })
+    }
+
+    async fn connect(&self, role: Role, remote: &RemoteConfig) -> anyhow::Result<Connection> {
+        let token = match role {
+            Role::Worker => &self.tokens.worker,
+            Role::Trainer => &self.tokens.trainer,
+        };
+        let credentials = Credentials {
+            role,
+            token: token.clone(),
+            transport: Transport::Tls {
+                certificate: self.certificate.clone(),
+            },
+        };
+        Ok(nats::connect(&self.address, &credentials, remote, "bench").await?)
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.process.kill();
+        let _ = self.process.wait();
+    }
+}
+
+pub fn run(config: &Config, json_output: bool) -> anyhow::Result<()> {
     let remote = RemoteConfig::default();
-    let relay = RelayHandle::start("127.0.0.1:0", &credentials, &remote)?;
-    let address = format!("localhost:{}", relay.address.port());
+    let server = Server::start(&remote)?;
     let runtime = tokio::runtime::Runtime::new()?;
     for pipeline in [Pipeline::Lidar, Pipeline::Images] {
         let settings = RacingSettings {
@@ -57,21 +145,16 @@ pub fn run(config: &Config, json_output: bool) -> anyhow::Result<()> {
             },
             shape.action_dim,
         );
-        let (per_second, decode_us) = runtime.block_on(stream_samples(
-            &address,
-            &credentials,
-            &remote,
-            &batches,
-            &decoder,
-        ))?;
-        let (weights_bytes, latencies) =
-            runtime.block_on(broadcast(&address, &credentials, &remote, &shape))?;
+        let (per_second, decode_us) =
+            runtime.block_on(stream_samples(&server, &remote, &batches, &decoder))?;
+        let (weights_bytes, latencies) = runtime.block_on(broadcast(&server, &remote, &shape))?;
         let p50 = latencies[latencies.len() / 2];
         let max = latencies[latencies.len() - 1];
         if json_output {
             println!(
                 "{}",
-                json!({"remote": pipeline, "workers": WORKERS, "steps": steps,
+                json!({"remote": pipeline, "transport": "nats", "workers": WORKERS,
+                       "steps": steps,
                        "samples_per_second": per_second,
                        "bytes_per_step": bytes as f64 / steps as f64,
                        "encode_us_per_step": encode_us, "decode_us_per_step": decode_us,
@@ -81,9 +164,9 @@ pub fn run(config: &Config, json_output: bool) -> anyhow::Result<()> {
         } else {
             println!(
                 "remote {pipeline:?}: {per_second:.0} samples/s from {WORKERS} workers to the \
-                 trainer over TLS ({:.0} bytes a step; encoding {encode_us:.0} µs, decoding \
-                 {decode_us:.0} µs a step); weights of {:.1} MB reach {WORKERS} workers in \
-                 {p50:.1} ms (p50), {max:.1} ms (max)",
+                 trainer through NATS over TLS ({:.0} bytes a step; encoding {encode_us:.0} µs, \
+                 decoding {decode_us:.0} µs a step); weights of {:.1} MB reach {WORKERS} \
+                 workers in {p50:.1} ms (p50), {max:.1} ms (max)",
                 bytes as f64 / steps as f64,
                 weights_bytes as f64 / 1e6
             );
@@ -140,20 +223,11 @@ fn encoded_drive(
     Ok((batches, encoding.as_secs_f64() * 1e6 / steps as f64, shape))
 }
 
-async fn client(
-    address: &str,
-    credentials: &Credentials,
-    remote: &RemoteConfig,
-    role: Role,
-) -> anyhow::Result<Client> {
-    Ok(connection::connect(address, credentials, remote, role, "bench").await?)
-}
-
-/// Pushes `batches` from [`WORKERS`] connections at once while a trainer connection pulls and
-/// decodes them: steps per second end to end, decoding µs per step.
+/// Publishes `batches` from [`WORKERS`] worker connections at once, each waiting for the
+/// stream's acknowledgement as a worker does, while the trainer's consumer reads and decodes
+/// them: steps per second end to end, decoding µs per step.
 async fn stream_samples(
-    address: &str,
-    credentials: &Credentials,
+    server: &Server,
     remote: &RemoteConfig,
     batches: &[SampleBatch],
     decoder: &SampleDecoder,
@@ -162,31 +236,38 @@ async fn stream_samples(
         .iter()
         .map(|b| b.segments.iter().map(|s| s.steps.len()).sum::<usize>())
         .sum();
-    let mut trainer = client(address, credentials, remote, Role::Trainer).await?;
-    let mut stream = trainer.pull_samples(PullRequest {}).await?.into_inner();
+    let trainer = jetstream::new(server.connect(Role::Trainer, remote).await?.client);
+    let consumer = nats::sample_consumer(&trainer, remote, 0)
+        .await
+        .map_err(anyhow::Error::msg)?;
+    let mut messages = consumer.messages().await?;
     let started = Instant::now();
     let batches = Arc::new(batches.to_vec());
+    let round: u64 = rand::random();
     let mut pushers = Vec::new();
     for worker in 0..WORKERS {
-        let mut pusher = client(address, credentials, remote, Role::Worker).await?;
+        let pusher = jetstream::new(server.connect(Role::Worker, remote).await?.client);
         let batches = batches.clone();
         pushers.push(tokio::spawn(async move {
-            for batch in batches.iter().skip(worker).step_by(WORKERS) {
-                pusher.push_samples(batch.clone()).await?;
+            for (i, batch) in batches.iter().enumerate().skip(worker).step_by(WORKERS) {
+                nats::store_samples(&pusher, batch, &format!("bench-{round:x}-{i}")).await?;
             }
             anyhow::Ok(())
         }));
     }
     let (mut received, mut decoding) = (0, Duration::ZERO);
     while received < total {
-        let batch = stream
-            .message()
-            .await?
-            .ok_or_else(|| anyhow::anyhow!("the relay ended the sample stream"))?;
+        let message = messages
+            .next()
+            .await
+            .context("the sample feed ended")?
+            .map_err(|e| anyhow::anyhow!("the sample feed: {e}"))?;
         let decode = Instant::now();
+        let batch = SampleBatch::decode(message.payload.clone())?;
         let runs = decoder.decode(&batch)?;
         decoding += decode.elapsed();
         received += runs.iter().map(|r| r.steps.len()).sum::<usize>();
+        message.ack().await.map_err(|e| anyhow::anyhow!("{e}"))?;
     }
     let seconds = started.elapsed().as_secs_f64();
     for pusher in pushers {
@@ -199,10 +280,10 @@ async fn stream_samples(
 }
 
 /// [`BROADCASTS`] publications of a SAC actor of `shape`: its size in bytes and the sorted
-/// milliseconds until every one of [`WORKERS`] watchers had it.
+/// milliseconds from the trainer's publication until every one of [`WORKERS`] subscribed
+/// workers had it.
 async fn broadcast(
-    address: &str,
-    credentials: &Credentials,
+    server: &Server,
     remote: &RemoteConfig,
     shape: &PolicyShape,
 ) -> anyhow::Result<(usize, Vec<f64>)> {
@@ -213,31 +294,21 @@ async fn broadcast(
     let run = rand::random();
     let mut watchers = Vec::new();
     for _ in 0..WORKERS {
-        let mut watcher = client(address, credentials, remote, Role::Worker).await?;
-        let stream = watcher
-            .watch_weights(WatchRequest {
-                run,
-                have_version: 0,
-            })
-            .await?
-            .into_inner();
-        watchers.push(stream);
+        let client = server.connect(Role::Worker, remote).await?.client;
+        watchers.push(client.subscribe(nats::WEIGHTS_SUBJECT).await?);
     }
-    let mut publisher = client(address, credentials, remote, Role::Trainer).await?;
+    let publisher = jetstream::new(server.connect(Role::Trainer, remote).await?.client);
     let mut latencies = Vec::new();
     let mut size = 0;
     for version in 1..=BROADCASTS as u64 {
         let message = weights::encode(run, version, shape, &tensors, (version, 0));
-        size = prost::Message::encoded_len(&message);
+        size = message.encoded_len();
         let started = Instant::now();
-        publisher.publish_weights(message).await?;
+        nats::store_weights(&publisher, &message).await?;
         for watcher in &mut watchers {
             loop {
-                let got = watcher
-                    .message()
-                    .await?
-                    .ok_or_else(|| anyhow::anyhow!("the relay ended the weights stream"))?;
-                if got.version == version {
+                let got = watcher.next().await.context("the weights feed ended")?;
+                if Weights::decode(got.payload)?.version == version {
                     break;
                 }
             }

@@ -49,7 +49,7 @@ pub struct Config {
     /// The training run: budget, random steps first, update ratio, memory, evaluation,
     /// checkpoints, reports.
     pub train: TrainConfig,
-    /// Training across machines: relay address, credentials, limits, batching, broadcasts.
+    /// Training across machines: the NATS server, credentials, limits, batching, broadcasts.
     pub remote: RemoteConfig,
 }
 

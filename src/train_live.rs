@@ -1,6 +1,6 @@
 //! `rtrl train --live`: training against the live game in real time. The pieces of remote
-//! training in one process: a relay on loopback, the trainer on a thread of its own (updates
-//! never stall the control loop), and a worker driving the live window on this thread.
+//! training in one process, linked by channels (no broker): the trainer on a thread of its own
+//! (updates never stall the control loop), and a worker driving the live window on this thread.
 
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -10,10 +10,7 @@ use env::{Env, LiveRacing, RealTimeEnv};
 use learn::Counters;
 use learn::run_folder::{LIVE_FILE, LiveRun, POLICY_FILE, write_json};
 use remote::trainer::TrainerSettings;
-use remote::{
-    Credentials, RelayHandle, RemoteTrainer, Transport, WorkerEvent, WorkerSettings, new_token,
-    worker,
-};
+use remote::{RemoteTrainer, WorkerEvent, WorkerSettings, in_process, worker};
 
 use crate::config::Config;
 use crate::trainer::{run_trainer, start_learning};
@@ -34,12 +31,7 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
     let (space, action_dim) = (env.observation_space(), env.action_space().dim);
     // One libtorch thread: the control loop's inference and the updates share the cores.
     tch::set_num_threads(1);
-    let credentials = Credentials {
-        token: new_token(),
-        transport: Transport::Insecure,
-    };
-    let relay = RelayHandle::start("127.0.0.1:0", &credentials, &config.remote)?;
-    let address = relay.address.to_string();
+    let (worker_link, trainer_link) = in_process(16);
     let stop = crate::stop::stop_flag()?;
 
     let device = config.device.resolve().context("choosing the device")?;
@@ -54,8 +46,6 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
     );
     let settings = TrainerSettings {
         name: "trainer".into(),
-        relay: address.clone(),
-        credentials: credentials.clone(),
         config: config.remote.clone(),
         seed: config.seed,
     };
@@ -69,7 +59,7 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
                 (|| -> anyhow::Result<Counters> {
                     let (learning, _) = start_learning(&config, &dir, resume, &space, action_dim)?;
                     let mut trainer = RemoteTrainer::new(learning, settings);
-                    run_trainer(&mut trainer, stop, &dir)?;
+                    run_trainer(&mut trainer, trainer_link, stop, &dir)?;
                     Ok(trainer.learning().counters().clone())
                 })()
             })
@@ -77,15 +67,13 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
     };
     let settings = WorkerSettings {
         name: "live".into(),
-        relay: address,
-        credentials,
         config: config.remote.clone(),
         seed: config.seed,
         max_rate: None,
         episodes: None,
         verify_samples: cfg!(debug_assertions),
     };
-    let driven = worker::run(&mut env, &settings, stop, |event| {
+    let driven = worker::run(&mut env, &settings, worker_link, stop, |event| {
         if let WorkerEvent::Dropped { steps, total } = event {
             tracing::warn!(
                 steps,
@@ -103,7 +91,6 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
         .join()
         .map_err(|_| anyhow::anyhow!("the trainer thread panicked"))??;
     let report = driven?;
-    drop(relay);
 
     let live_loop = env.benchmarks().report();
     let live = LiveRun {

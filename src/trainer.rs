@@ -11,7 +11,7 @@ use env::ObservationSpace;
 use learn::run_folder::{CONFIG_FILE, CONFIG_KEY, new_run_folder, write_atomically};
 use learn::{Learning, RunLog, build_learner};
 use remote::trainer::{TrainerEvent, TrainerSettings};
-use remote::{Credentials, RemoteTrainer};
+use remote::{Credentials, RemoteTrainer, Role, TrainerLink};
 
 use crate::config::Config;
 use crate::progress::Progress;
@@ -19,9 +19,9 @@ use crate::remote::ConnectionArgs;
 
 #[derive(Args, Debug)]
 pub struct TrainerArgs {
-    /// The relay, host:port (overrides `[remote] relay`).
+    /// The NATS server, host:port (overrides `[remote] server`).
     #[arg(long)]
-    relay: Option<String>,
+    server: Option<String>,
     /// Run folder [default: runs/remote-ALGORITHM-seedSEED, numbered when taken].
     #[arg(long, conflicts_with = "resume")]
     out: Option<PathBuf>,
@@ -36,7 +36,7 @@ pub struct TrainerArgs {
 }
 
 pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
-    // Where the relay is and how to reach it are this machine's, not the run's.
+    // Where the server is and how to reach it are this machine's, not the run's.
     let mut remote = config.remote.clone();
     let (dir, mut config) = match &args.resume {
         Some(dir) => (
@@ -53,35 +53,38 @@ pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
         }
     };
     args.connection.apply(&mut remote);
-    if let Some(relay) = &args.relay {
-        remote.relay = relay.clone();
+    if let Some(server) = &args.server {
+        remote.server = server.clone();
     }
     if let Some(steps) = args.steps {
         config.train.steps = steps;
     }
-    let credentials = Credentials::load(&remote, args.connection.insecure, false)?;
+    let credentials = Credentials::load(&remote, Role::Trainer, args.connection.insecure)?;
     let env = config.make_env(config.seed)?;
     let (space, action_dim) = (env.observation_space(), env.action_space().dim);
     drop(env);
     let (learning, device) =
         start_learning(&config, &dir, args.resume.is_some(), &space, action_dim)?;
     println!(
-        "rtrl trainer: {} (observation: {space}) on {device:?}, {} samples from the relay at {}, run folder {}",
+        "rtrl trainer: {} (observation: {space}) on {device:?}, {} samples through the server \
+         at {}, run folder {}",
         config.learner.algorithm.name(),
         config.train.steps,
-        remote.relay,
+        remote.server,
         dir.display()
     );
+    let link = TrainerLink::Nats {
+        server: remote.server.clone(),
+        credentials,
+    };
     let settings = TrainerSettings {
         name: format!("trainer-{}", std::process::id()),
-        relay: remote.relay.clone(),
-        credentials,
         config: remote,
         seed: config.seed,
     };
     let mut trainer = RemoteTrainer::new(learning, settings);
     let stop = crate::stop::stop_flag()?;
-    run_trainer(&mut trainer, stop, &dir)?;
+    run_trainer(&mut trainer, link, stop, &dir)?;
     let counters = trainer.learning().counters();
     println!(
         "{} samples, {} updates in {:.1} min; policy {} (drive it: rtrl run --policy {})",
@@ -123,10 +126,11 @@ pub fn start_learning(
     Ok((learning, device))
 }
 
-/// Learns from the relay's samples to the run's budget (or `stop`), its events into the run's
+/// Learns from the samples of `link` to the run's budget (or `stop`), its events into the run's
 /// reports and a progress bar.
 pub fn run_trainer(
     trainer: &mut RemoteTrainer,
+    link: TrainerLink,
     stop: &AtomicBool,
     dir: &Path,
 ) -> anyhow::Result<()> {
@@ -134,7 +138,7 @@ pub fn run_trainer(
     let mut progress = Progress::new(trainer.learning().config().steps as u64, &log);
     progress.set_position(trainer.learning().counters().env_steps);
     let mut failure = None;
-    trainer.run(stop, |event| match event {
+    trainer.run(link, stop, |event| match event {
         TrainerEvent::Train(event) => {
             if let Err(error) = log.record(&event) {
                 failure.get_or_insert(error);
@@ -145,9 +149,9 @@ pub fn run_trainer(
         TrainerEvent::Rejected { worker, reason } => {
             progress.suspend(|| tracing::warn!(worker, "discarded a sample batch: {reason}"))
         }
-        TrainerEvent::Connected => progress.println("connected to the relay again"),
+        TrainerEvent::Connected => progress.println("connected to the server again"),
         TrainerEvent::Disconnected(reason) => {
-            progress.println(&format!("relay away ({reason}): waiting for it"))
+            progress.println(&format!("server away ({reason}): waiting for it"))
         }
     })?;
     progress.finish();

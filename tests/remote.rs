@@ -1,23 +1,23 @@
-//! Remote training on loopback with the real binaries: a relay (TLS, a generated certificate
-//! and token), a trainer and SimEnv workers learning together; workers and the relay killed and
-//! restarted; a wrong token refused; oversized and garbage messages refused without the relay
-//! failing or growing.
+//! Remote training on loopback with the real binaries and a real `nats-server` (started by
+//! `rtrl serve` with TLS and generated credentials): a trainer and SimEnv workers learning
+//! together; workers and the server killed and restarted; a trainer killed and resumed losing
+//! no sample; wrong credentials refused; what a worker's credential cannot do; idle
+//! connections and hostile clients that leave a real trainer and worker working.
 
 #![cfg(feature = "torch")] // they train: the libtorch-free build has tests/play_build.rs
 
 mod common;
 
-use std::io::Write;
-use std::net::TcpStream;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use common::{Spawned, rtrl, text};
-use remote::RemoteConfig;
-use remote::connection::{self, Credentials, Transport};
-use remote::proto::{
-    HelloRequest, Observation, PushReply, Role, SampleBatch, Segment, StatsRequest, Step,
-};
+use async_nats::jetstream;
+use common::{Spawned, free_port, rtrl, start_server, text};
+use prost::Message;
+use remote::nats::{self, Connection};
+use remote::proto::{Observation, SampleBatch, Segment, Step};
+use remote::{Credentials, RemoteConfig, Role, Transport};
+use tokio_stream::StreamExt;
 
 /// The tests that train take turns: each runs four processes on the machine's cores.
 static TRAINING: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -28,8 +28,20 @@ fn take_turn() -> std::sync::MutexGuard<'static, ()> {
         .unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-/// Writes credentials and the config of a small run into `dir`; the config's path.
-fn setup(dir: &Path, extra: &str) -> String {
+/// Credentials and the config of a small run in `dir`, its `[train]` lines replaced by those
+/// of `train`; the config's path.
+fn setup(dir: &Path, train: &str) -> String {
+    let replaced = |line: &str| {
+        let key = line.split('=').next().unwrap().trim();
+        train.lines().any(|own| own.split('=').next().unwrap().trim() == key)
+    };
+    let defaults = ["steps = 8000", "checkpoint_every = 2000"];
+    let train_lines: Vec<&str> = defaults
+        .into_iter()
+        .filter(|line| !replaced(line))
+        .chain(train.lines())
+        .collect();
+    let train = train_lines.join("\n");
     let creds = dir.join("creds");
     let out = rtrl(&["serve", "--gen-cert", creds.to_str().unwrap()]);
     assert!(out.status.success(), "{}", text(&out.stderr));
@@ -42,44 +54,39 @@ fn setup(dir: &Path, extra: &str) -> String {
 hidden = [64, 64]
 batch_size = 64
 [train]
-steps = 8000
 start_steps = 600
-checkpoint_every = 2000
 report_every = 100
+{train}
 [remote]
-listen = \"127.0.0.1:0\"
-token_file = \"{creds}/token\"
-cert = \"{creds}/relay.crt\"
-key = \"{creds}/relay.key\"
+cert = \"{creds}/server.crt\"
+key = \"{creds}/server.key\"
+worker_token_file = \"{creds}/worker.token\"
+trainer_token_file = \"{creds}/trainer.token\"
+store = \"{store}\"
 publish_every = 150
 batch_steps = 50
 backoff_max = 1.0
-{extra}",
-            creds = creds.display()
+",
+            creds = creds.display(),
+            store = dir.join("store").display()
         ),
     )
     .unwrap();
     config.to_str().unwrap().to_owned()
 }
 
-/// Starts `rtrl serve` and returns it with the port it listens on.
-fn start_relay(config: &str, listen: Option<&str>) -> (Spawned, u16) {
-    let mut args = vec!["--config", config, "serve"];
-    if let Some(listen) = listen {
-        args.extend(["--listen", listen]);
-    }
-    let relay = Spawned::start(&args);
-    let line = relay.wait_for("relay on", Duration::from_secs(20));
-    let port = line
-        .split_whitespace()
-        .find_map(|word| word.rsplit_once(':').and_then(|(_, p)| p.parse().ok()))
-        .unwrap_or_else(|| panic!("no port in {line:?}"));
-    (relay, port)
+fn token(config: &str, role: Role) -> String {
+    let creds = Path::new(config).parent().unwrap().join("creds");
+    creds
+        .join(format!("{}.token", role.user()))
+        .display()
+        .to_string()
 }
 
-fn start_worker(config: &str, port: u16, name: &str, seed: &str) -> Spawned {
-    let relay = format!("localhost:{port}");
-    Spawned::start(&[
+fn start_worker(config: &str, port: u16, name: &str, seed: &str, extra: &[&str]) -> Spawned {
+    let server = format!("localhost:{port}");
+    let token = token(config, Role::Worker);
+    let mut args = vec![
         "--config",
         config,
         "--seed",
@@ -87,27 +94,35 @@ fn start_worker(config: &str, port: u16, name: &str, seed: &str) -> Spawned {
         "--device",
         "cpu",
         "worker",
-        "--relay",
-        &relay,
+        "--server",
+        &server,
+        "--token-file",
+        &token,
         "--name",
         name,
         "--max-rate",
         "120",
-    ])
+    ];
+    args.extend(extra);
+    Spawned::start(&args)
 }
 
-fn start_trainer(config: &str, port: u16, out: &Path) -> Spawned {
-    let relay = format!("localhost:{port}");
+fn start_trainer(config: &str, port: u16, run: &Path, resume: bool) -> Spawned {
+    let server = format!("localhost:{port}");
+    let token = token(config, Role::Trainer);
+    let folder = if resume { "--resume" } else { "--out" };
     Spawned::start(&[
         "--config",
         config,
         "--device",
         "cpu",
         "trainer",
-        "--relay",
-        &relay,
-        "--out",
-        out.to_str().unwrap(),
+        "--server",
+        &server,
+        "--token-file",
+        &token,
+        folder,
+        run.to_str().unwrap(),
     ])
 }
 
@@ -128,7 +143,7 @@ fn versions(worker: &Spawned) -> Vec<u64> {
 
 fn episodes(run: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run.join("episodes.jsonl"))
-        .unwrap()
+        .unwrap_or_default()
         .lines()
         .map(|line| serde_json::from_str(line).unwrap())
         .collect()
@@ -143,16 +158,17 @@ fn mean_return(episodes: &[serde_json::Value]) -> f64 {
 }
 
 #[test]
-fn a_relay_a_trainer_and_two_sim_workers_learn_together() {
+fn a_server_a_trainer_and_two_sim_workers_learn_together() {
     let _turn = take_turn();
     let dir = tempfile::tempdir().unwrap();
     let config = setup(dir.path(), "");
-    let (mut relay, port) = start_relay(&config, None);
+    let port = free_port();
+    let mut server = start_server(&config, port, &[]);
     let run = dir.path().join("run");
-    let mut trainer = start_trainer(&config, port, &run);
+    let mut trainer = start_trainer(&config, port, &run, false);
     let mut workers = [
-        start_worker(&config, port, "w1", "11"),
-        start_worker(&config, port, "w2", "12"),
+        start_worker(&config, port, "w1", "11", &[]),
+        start_worker(&config, port, "w2", "12", &[]),
     ];
     let status = trainer.wait(Duration::from_secs(240));
     assert!(status.success(), "{:#?}", trainer.lines());
@@ -160,7 +176,7 @@ fn a_relay_a_trainer_and_two_sim_workers_learn_together() {
     for worker in &mut workers {
         assert!(worker.terminate(Duration::from_secs(20)).success());
     }
-    assert!(relay.terminate(Duration::from_secs(10)).success());
+    assert!(server.process.interrupt().success());
 
     let episodes = episodes(&run);
     for name in ["w1", "w2"] {
@@ -212,43 +228,43 @@ fn a_relay_a_trainer_and_two_sim_workers_learn_together() {
 }
 
 #[test]
-fn workers_and_the_relay_killed_and_restarted_are_rejoined() {
+fn workers_and_the_server_killed_and_restarted_are_rejoined() {
     let _turn = take_turn();
     let dir = tempfile::tempdir().unwrap();
     let config = setup(dir.path(), "");
-    let (mut relay, port) = start_relay(&config, None);
+    let port = free_port();
+    let mut server = start_server(&config, port, &[]);
     let run = dir.path().join("run");
-    let mut trainer = start_trainer(&config, port, &run);
-    let mut survivor = start_worker(&config, port, "survivor", "21");
-    let mut doomed = start_worker(&config, port, "doomed", "22");
+    let mut trainer = start_trainer(&config, port, &run, false);
+    let mut survivor = start_worker(&config, port, "survivor", "21", &[]);
+    let mut doomed = start_worker(&config, port, "doomed", "22", &[]);
     // Wait for learning to start, then kill a worker mid-stream and start it again.
     survivor.wait_for(" in use (", Duration::from_secs(120));
     doomed.kill();
-    let mut reborn = start_worker(&config, port, "reborn", "23");
+    let mut reborn = start_worker(&config, port, "reborn", "23", &[]);
     reborn.wait_for(" in use (", Duration::from_secs(30));
 
-    // The relay vanishes; the workers drive on and buffer; a new relay on the same port is
-    // rejoined by everyone and gets the weights again.
+    // The server vanishes; the workers drive on and buffer; the server started again on the
+    // same port and store is rejoined by everyone, and new weights come.
     let before = *versions(&survivor).last().unwrap();
-    relay.kill();
-    survivor.wait_for("relay away", Duration::from_secs(20));
+    server.kill();
+    survivor.wait_for("server away", Duration::from_secs(20));
     std::thread::sleep(Duration::from_secs(2));
-    let listen = format!("127.0.0.1:{port}");
-    let (mut relay, _) = start_relay(&config, Some(&listen));
-    let back = survivor.wait_for("connected to the relay again", Duration::from_secs(20));
+    let mut server = start_server(&config, port, &[]);
+    let back = survivor.wait_for("connected to the server again", Duration::from_secs(30));
     let away: u64 = back
         .split(['(', ' '])
         .find_map(|word| word.parse().ok())
         .unwrap_or_else(|| panic!("no step count in {back:?}"));
     assert!(
         away > 50,
-        "the worker drove on while the relay was away: {back}"
+        "the worker drove on while the server was away: {back}"
     );
     let deadline = Instant::now() + Duration::from_secs(120);
     while versions(&survivor).last().is_none_or(|&v| v <= before) {
         assert!(
             Instant::now() < deadline,
-            "no new weights after the relay came back"
+            "no new weights after the server came back"
         );
         std::thread::sleep(Duration::from_millis(100));
     }
@@ -257,7 +273,7 @@ fn workers_and_the_relay_killed_and_restarted_are_rejoined() {
     for worker in [&mut survivor, &mut reborn] {
         assert!(worker.terminate(Duration::from_secs(20)).success());
     }
-    assert!(relay.terminate(Duration::from_secs(10)).success());
+    assert!(server.process.interrupt().success());
     let episodes = episodes(&run);
     for name in ["survivor", "reborn"] {
         assert!(
@@ -277,39 +293,82 @@ fn checkpoint_steps(run: &Path) -> u64 {
 }
 
 #[test]
-fn a_trainer_stopped_by_a_relay_that_refuses_it_saves_what_it_learnt() {
+fn a_trainer_killed_and_resumed_loses_no_sample_it_had_acknowledged() {
+    let _turn = take_turn();
+    let dir = tempfile::tempdir().unwrap();
+    // A budget no run reaches: the trainer is stopped by hand.
+    let config = setup(dir.path(), "steps = 1000000\ncheckpoint_every = 1000");
+    let port = free_port();
+    let mut server = start_server(&config, port, &[]);
+    let run = dir.path().join("run");
+    let mut trainer = start_trainer(&config, port, &run, false);
+    let mut worker = start_worker(&config, port, "w", "41", &["--episodes", "40"]);
+    // Killed well after its first checkpoint (1,000 steps), with batches acknowledged since.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while episodes(&run)
+        .last()
+        .is_none_or(|e| e["env_steps"].as_u64().unwrap() < 1600)
+    {
+        assert!(Instant::now() < deadline, "{:#?}", trainer.lines());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    trainer.kill();
+    let checkpointed = checkpoint_steps(&run);
+    let learnt = episodes(&run).last().unwrap()["env_steps"]
+        .as_u64()
+        .unwrap();
+    assert!(checkpointed < learnt, "{checkpointed} ≥ {learnt}");
+    let mut resumed = start_trainer(&config, port, &run, true);
+    assert!(worker.wait(Duration::from_secs(120)).success());
+    let report = worker.wait_for("\"batches_sent\"", Duration::from_secs(1));
+    let report: serde_json::Value =
+        serde_json::from_str(report.split_once(": ").unwrap().1).unwrap();
+    assert_eq!(report["unsent_batches"], 0, "{report}");
+    let driven = report["steps"].as_u64().unwrap();
+    // The worker's last episode reaches the resumed trainer with every step before it.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let last = loop {
+        let last = episodes(&run)
+            .into_iter()
+            .rfind(|e| e["episode"].as_u64() == Some(39));
+        if let Some(last) = last {
+            break last;
+        }
+        assert!(Instant::now() < deadline, "{:#?}", resumed.lines());
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(
+        last["env_steps"].as_u64().unwrap(),
+        driven,
+        "the worker drove {driven} steps; checkpoint at {checkpointed}, {learnt} learnt when \
+         killed: {:#?}",
+        resumed.lines()
+    );
+    assert!(resumed.terminate(Duration::from_secs(30)).success());
+    assert_eq!(checkpoint_steps(&run), driven);
+    assert!(server.process.interrupt().success());
+}
+
+#[test]
+fn a_trainer_stopped_by_a_server_that_refuses_it_saves_what_it_learnt() {
     let _turn = take_turn();
     let dir = tempfile::tempdir().unwrap();
     // Checkpoints only at the end: whatever the trainer learns, its one chance to keep it is
     // the save when it stops.
-    let config = setup(dir.path(), "");
-    let text = std::fs::read_to_string(&config).unwrap();
-    std::fs::write(
-        &config,
-        text.replace("checkpoint_every = 2000", "checkpoint_every = 100000"),
-    )
-    .unwrap();
-    let (mut relay, port) = start_relay(&config, None);
+    let config = setup(dir.path(), "checkpoint_every = 100000");
+    let port = free_port();
+    let mut server = start_server(&config, port, &[]);
     let run = dir.path().join("run");
-    let mut trainer = start_trainer(&config, port, &run);
-    let mut worker = start_worker(&config, port, "w", "31");
+    let mut trainer = start_trainer(&config, port, &run, false);
+    let mut worker = start_worker(&config, port, "w", "31", &[]);
     worker.wait_for(" in use (", Duration::from_secs(120));
-    // The relay comes back with another token: the trainer's reconnection is refused, which no
-    // backoff cures.
-    relay.kill();
-    let wrong = dir.path().join("other-token");
-    std::fs::write(&wrong, "0123456789abcdef0123456789abcdef\n").unwrap();
-    let listen = format!("127.0.0.1:{port}");
-    let other = Spawned::start(&[
-        "--config",
-        &config,
-        "serve",
-        "--listen",
-        &listen,
-        "--token-file",
-        wrong.to_str().unwrap(),
-    ]);
-    other.wait_for("relay on", Duration::from_secs(20));
+    // The server comes back with another trainer token: the trainer's reconnection is
+    // refused, which no backoff cures.
+    server.kill();
+    let other = dir.path().join("other-token");
+    std::fs::write(&other, "0123456789abcdef0123456789abcdef\n").unwrap();
+    let other = other.to_str().unwrap();
+    let _server = start_server(&config, port, &["--trainer-token-file", other]);
     let status = trainer.wait(Duration::from_secs(60));
     assert!(!status.success(), "{:#?}", trainer.lines());
     let learnt: u64 = episodes(&run)
@@ -323,175 +382,223 @@ fn a_trainer_stopped_by_a_relay_that_refuses_it_saves_what_it_learnt() {
         checkpoint_steps(&run),
         trainer.lines()
     );
-    // The worker is refused by the new relay too (it stops on that, or is stopped here).
     worker.kill();
 }
 
 #[test]
-fn a_client_with_a_wrong_token_is_refused() {
+fn a_worker_with_the_trainer_token_or_a_wrong_one_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let config = setup(dir.path(), "");
-    let (mut relay, port) = start_relay(&config, None);
+    let port = free_port();
+    let mut server = start_server(&config, port, &[]);
     let wrong = dir.path().join("wrong-token");
     std::fs::write(&wrong, "0123456789abcdef0123456789abcdef\n").unwrap();
-    let relay_address = format!("localhost:{port}");
-    let out = rtrl(&[
-        "--config",
-        &config,
-        "worker",
-        "--relay",
-        &relay_address,
-        "--token-file",
-        wrong.to_str().unwrap(),
-        "--episodes",
-        "1",
-    ]);
-    assert!(!out.status.success());
-    let stderr = text(&out.stderr);
-    assert!(stderr.contains("refused this client's token"), "{stderr}");
-    assert!(relay.terminate(Duration::from_secs(10)).success());
-    let last = relay.lines().join("\n");
-    assert!(!last.contains(" 0 calls refused"), "{last}");
+    let address = format!("localhost:{port}");
+    for token in [token(&config, Role::Trainer), wrong.display().to_string()] {
+        let out = rtrl(&[
+            "--config",
+            &config,
+            "worker",
+            "--server",
+            &address,
+            "--token-file",
+            &token,
+            "--episodes",
+            "1",
+        ]);
+        assert!(!out.status.success());
+        let stderr = text(&out.stderr);
+        assert!(
+            stderr.contains("refused this client's worker token"),
+            "{stderr}"
+        );
+    }
+    assert!(server.process.interrupt().success());
 }
 
-/// Bytes where a SampleBatch has its segments: not a Segment.
-#[derive(Clone, PartialEq, prost::Message)]
-struct Garbage {
-    #[prost(bytes = "vec", tag = "3")]
-    segments: Vec<u8>,
-}
-
-/// The relay's resident memory, kB.
-fn resident_kb(pid: u32) -> u64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    status
-        .lines()
-        .find_map(|line| line.strip_prefix("VmRSS:"))
-        .and_then(|value| value.split_whitespace().next()?.parse().ok())
+/// A client of the server in `config` as `role`.
+async fn connect(config: &str, port: u16, role: Role) -> Connection {
+    let creds = Path::new(config).parent().unwrap().join("creds");
+    let credentials = Credentials {
+        role,
+        token: nats::read_token(Path::new(&token(config, role))).unwrap(),
+        transport: Transport::Tls {
+            certificate: creds.join("server.crt"),
+        },
+    };
+    let address = format!("localhost:{port}");
+    nats::connect(&address, &credentials, &RemoteConfig::default(), "probe")
+        .await
         .unwrap()
 }
 
-#[test]
-fn oversized_and_garbage_messages_are_refused_and_the_relay_stays_small() {
-    let dir = tempfile::tempdir().unwrap();
-    let config = setup(
-        dir.path(),
-        "max_message_bytes = 65536\nrelay_queue_bytes = 1048576\n",
-    );
-    let (mut relay, port) = start_relay(&config, None);
-    let pid = relay.process.0.id();
-    let creds = dir.path().join("creds");
-    let remote = RemoteConfig {
-        token_file: Some(creds.join("token")),
-        cert: Some(creds.join("relay.crt")),
-        // This client would send anything.
-        max_message_bytes: 64 << 20,
-        ..RemoteConfig::default()
-    };
-    let credentials = Credentials::load(&remote, false, false).unwrap();
-    assert!(matches!(credentials.transport, Transport::Tls { .. }));
-    let address = format!("localhost:{port}");
-    let runtime = tokio::runtime::Runtime::new().unwrap();
-    let huge = SampleBatch {
-        worker: "x".into(),
+fn batch(worker: &str, protocol_valid: bool) -> (SampleBatch, async_nats::HeaderMap) {
+    let batch = SampleBatch {
+        worker: worker.into(),
         segments: vec![Segment {
             first: Some(Observation {
-                floats: vec![0.5; 1 << 20],
+                floats: vec![0.5; 83],
                 frames: vec![],
             }),
             steps: vec![Step::default()],
         }],
         ..SampleBatch::default()
     };
-    let rounds = |n: usize| {
-        for _ in 0..n {
-            // Bytes that are not TLS, then a TLS connection that sends a 4 MB message.
-            let mut raw = TcpStream::connect(("127.0.0.1", port)).unwrap();
-            let junk: Vec<u8> = (0..1 << 20)
-                .map(|i: u32| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
-                .collect();
-            let _ = raw.write_all(&junk);
-            drop(raw);
-            let refused = runtime.block_on(async {
-                let mut client =
-                    connection::connect(&address, &credentials, &remote, Role::Observer, "probe")
-                        .await
-                        .unwrap();
-                client.push_samples(huge.clone()).await.unwrap_err()
-            });
-            assert_eq!(refused.code(), tonic::Code::OutOfRange, "{refused:?}");
-        }
-    };
-    rounds(3);
-    let settled = resident_kb(pid);
-    rounds(20);
-    let after = resident_kb(pid);
-    assert!(
-        after < settled + 20_000,
-        "the relay grew from {settled} kB to {after} kB"
-    );
-    // A valid frame whose bytes are not a SampleBatch, and a client of another protocol.
-    let (garbage, version) = runtime.block_on(async {
-        let mut client =
-            connection::connect(&address, &credentials, &remote, Role::Observer, "probe")
-                .await
-                .unwrap();
-        let version = client
-            .hello(HelloRequest {
-                protocol: 99,
-                ..HelloRequest::default()
-            })
+    let mut headers = nats::protocol_headers();
+    if !protocol_valid {
+        headers.insert(nats::PROTOCOL_HEADER, "99");
+    }
+    (batch, headers)
+}
+
+#[test]
+fn a_worker_credential_cannot_publish_weights_consume_samples_or_read_the_trainer_inbox() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = setup(dir.path(), "");
+    let port = free_port();
+    let mut server = start_server(&config, port, &[]);
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let trainer = connect(&config, port, Role::Trainer).await.client;
+        let trainer_js = jetstream::new(trainer.clone());
+        nats::declare_streams(&trainer_js, &RemoteConfig::default())
             .await
-            .unwrap_err();
-        let endpoint = tonic::transport::Endpoint::from_shared(format!("https://{address}"))
-            .unwrap()
-            .tls_config(
-                tonic::transport::ClientTlsConfig::new()
-                    .ca_certificate(tonic::transport::Certificate::from_pem(
-                        std::fs::read(creds.join("relay.crt")).unwrap(),
-                    ))
-                    .domain_name("localhost"),
-            )
             .unwrap();
-        let mut raw = tonic::client::Grpc::new(endpoint.connect().await.unwrap());
-        raw.ready().await.unwrap();
-        let mut request = tonic::Request::new(Garbage {
-            segments: vec![0xff; 4096],
-        });
-        let token = std::fs::read_to_string(creds.join("token")).unwrap();
-        request.metadata_mut().insert(
-            "authorization",
-            format!("Bearer {}", token.trim()).parse().unwrap(),
+        let worker = connect(&config, port, Role::Worker).await.client;
+        let worker_js = jetstream::new(worker.clone());
+        // What a worker may do: store samples.
+        let (sample, _) = batch("w", true);
+        nats::store_samples(&worker_js, &sample, "probe-1")
+            .await
+            .unwrap();
+        // Snooping subscriptions: the samples' subject and the trainer's inbox.
+        let mut samples = worker.subscribe(nats::SAMPLES_SUBJECT).await.unwrap();
+        let mut inbox = worker.subscribe("_INBOX.trainer.>").await.unwrap();
+        // Weights from a worker: refused, so never stored.
+        let forged = remote::weights::encode(
+            7,
+            1,
+            &policy::PolicyShape {
+                observation_dim: 1,
+                images: None,
+                action_dim: 1,
+                hidden: vec![1],
+                cnn: Default::default(),
+            },
+            &[],
+            (0, 0),
         );
-        let garbage = raw
-            .unary::<_, PushReply, _>(
-                request,
-                "/rtrl.remote.v1.Relay/PushSamples".parse().unwrap(),
-                tonic_prost::ProstCodec::default(),
+        let refused = tokio::time::timeout(
+            Duration::from_secs(15),
+            nats::store_weights(&worker_js, &forged),
+        )
+        .await;
+        assert!(
+            !matches!(refused, Ok(Ok(()))),
+            "a worker stored weights: {refused:?}"
+        );
+        let weights = trainer_js
+            .get_stream(nats::WEIGHTS_STREAM)
+            .await
+            .unwrap()
+            .info()
+            .await
+            .unwrap()
+            .state
+            .messages;
+        assert_eq!(weights, 0, "the weights stream holds a worker's message");
+        // A consumer of the samples: refused.
+        let consumer = tokio::time::timeout(
+            Duration::from_secs(15),
+            nats::sample_consumer(&worker_js, &RemoteConfig::default(), 0),
+        )
+        .await;
+        assert!(
+            !matches!(consumer, Ok(Ok(_))),
+            "a worker made a consumer of the samples"
+        );
+        // The trainer reads the sample (its inbox busy), the worker's snoops get nothing.
+        let trainer_consumer = nats::sample_consumer(&trainer_js, &RemoteConfig::default(), 0)
+            .await
+            .unwrap();
+        let mut feed = trainer_consumer.messages().await.unwrap();
+        let read = feed.next().await.unwrap().unwrap();
+        assert_eq!(SampleBatch::decode(read.payload.clone()).unwrap(), sample);
+        let (another, _) = batch("w", true);
+        nats::store_samples(&worker_js, &another, "probe-2")
+            .await
+            .unwrap();
+        let snooped = tokio::time::timeout(Duration::from_secs(2), async {
+            tokio::select! {
+                message = samples.next() => message,
+                message = inbox.next() => message,
+            }
+        })
+        .await;
+        assert!(
+            !matches!(snooped, Ok(Some(_))),
+            "a worker read another's message: {snooped:?}"
+        );
+    });
+    assert!(server.process.interrupt().success());
+}
+
+#[test]
+fn idle_connections_and_hostile_clients_leave_a_trainer_and_a_worker_working() {
+    let _turn = take_turn();
+    let dir = tempfile::tempdir().unwrap();
+    let config = setup(dir.path(), "steps = 2500");
+    let port = free_port();
+    let mut server = start_server(&config, port, &[]);
+    // A worker's credential sending what is no sample batch, and batches of another protocol.
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let hostile = runtime.block_on(async {
+        let worker = connect(&config, port, Role::Worker).await.client;
+        worker
+            .publish_with_headers(
+                nats::SAMPLES_SUBJECT,
+                nats::protocol_headers(),
+                vec![0xff; 4096].into(),
             )
             .await
-            .unwrap_err();
-        (garbage, version)
+            .unwrap();
+        let (sample, other_protocol) = batch("hostile", false);
+        worker
+            .publish_with_headers(
+                nats::SAMPLES_SUBJECT,
+                other_protocol,
+                sample.encode_to_vec().into(),
+            )
+            .await
+            .unwrap();
+        worker.flush().await.unwrap();
+        worker
     });
-    assert_eq!(garbage.code(), tonic::Code::Internal, "{garbage:?}");
-    assert_eq!(
-        version.code(),
-        tonic::Code::FailedPrecondition,
-        "{version:?}"
-    );
-    assert!(
-        version.message().contains("run the same rtrl version"),
-        "{version:?}"
-    );
-    // Still serving, nothing queued from any of it.
-    let stats = runtime.block_on(async {
-        let mut client =
-            connection::connect(&address, &credentials, &remote, Role::Observer, "probe")
-                .await
-                .unwrap();
-        client.stats(StatsRequest {}).await.unwrap().into_inner()
+    // 2,000 connections that never say anything (the server closes each after its
+    // authentication timeout), opened in a thread that holds them through the run.
+    let (opened, holding) = std::sync::mpsc::channel();
+    let idle = std::thread::spawn(move || {
+        let mut held = Vec::new();
+        for _ in 0..2000 {
+            match std::net::TcpStream::connect(("127.0.0.1", port)) {
+                Ok(stream) => held.push(stream),
+                Err(_) => std::thread::sleep(Duration::from_millis(5)),
+            }
+        }
+        opened.send(held.len()).unwrap();
+        std::thread::sleep(Duration::from_secs(20));
     });
-    assert_eq!(stats.batches_in, 0);
-    assert_eq!(stats.queued_bytes, 0);
-    assert!(relay.terminate(Duration::from_secs(10)).success());
+    let held = holding.recv().unwrap();
+    let run = dir.path().join("run");
+    let mut trainer = start_trainer(&config, port, &run, false);
+    let mut worker = start_worker(&config, port, "w", "51", &[]);
+    let status = trainer.wait_fed_by(&mut worker, Duration::from_secs(180));
+    assert!(status.success(), "{:#?}", trainer.lines());
+    assert!(worker.terminate(Duration::from_secs(20)).success());
+    assert!(versions(&worker).len() >= 2, "{:#?}", worker.lines());
+    assert!(episodes(&run).iter().all(|e| e["worker"] == "w"));
+    eprintln!("{held} idle connections were opened");
+    drop(hostile);
+    idle.join().unwrap();
+    assert!(server.process.interrupt().success());
 }

@@ -2,7 +2,7 @@
 //! under Wine on the X display: its telemetry server read by the Linux client, a policy driven
 //! in the synthetic env to the Linux build's lap time, the live stack on Windows code paths
 //! (GDI capture, scan-code keys, telemetry), a Windows worker feeding a Linux trainer through a
-//! TLS relay, the writers, and the errors a user meets first.
+//! TLS NATS server, the writers, and the errors a user meets first.
 //!
 //! `./x test` builds the exe (`./x build-windows`), puts the `bcryptprimitives.dll` that Wine 8
 //! lacks beside it, and runs these with `RTRL_WINDOWS_EXE` and `RTRL_WINE` set; a plain
@@ -17,7 +17,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{Spawned, focus_sim_window, oval_policy, rtrl, start_sim_command, take_display, text};
+use common::{
+    Spawned, focus_sim_window, free_port, oval_policy, rtrl, start_server, start_sim_command,
+    take_display, text,
+};
 use reward::TelemetryClient;
 
 const NEEDS_WINE: &str = "needs Wine and the Windows build: ./x test runs it";
@@ -225,13 +228,15 @@ fn a_missing_window_a_wrong_size_and_a_silent_feed_are_refused_clearly_on_window
 
 #[test]
 #[ignore = "needs Wine and the Windows build: ./x test runs it"]
-fn a_windows_live_worker_feeds_a_linux_trainer_through_a_tls_relay() {
+fn a_windows_live_worker_feeds_a_linux_trainer_through_a_tls_nats_server() {
     let _display = take_display().expect("a DISPLAY: ./x test starts Xvfb and openbox");
     let dir = tempfile::tempdir().unwrap();
     // The credentials are written by the Windows program (atomic writes on Windows).
     let creds = dir.path().join("creds");
     let made = windows_output(&["serve", "--gen-cert", &windows_path(&creds)]);
     assert!(made.status.success(), "{}", text(&made.stderr));
+    let store = dir.path().join("store");
+    let store = store.to_str().unwrap();
     let remote = |creds: &str, sep: &str| {
         format!(
             "seed = 5
@@ -244,10 +249,11 @@ start_steps = 100
 checkpoint_every = 400
 report_every = 100
 [remote]
-listen = \"127.0.0.1:0\"
-token_file = \"{creds}{sep}token\"
-cert = \"{creds}{sep}relay.crt\"
-key = \"{creds}{sep}relay.key\"
+cert = \"{creds}{sep}server.crt\"
+key = \"{creds}{sep}server.key\"
+worker_token_file = \"{creds}{sep}worker.token\"
+trainer_token_file = \"{creds}{sep}trainer.token\"
+store = \"{store}\"
 publish_every = 25
 batch_steps = 25
 # At the next step, not the next episode: a random driver's first live episode may outlast
@@ -259,13 +265,10 @@ swap = \"immediate\"
     let linux_config = dir.path().join("remote.toml");
     std::fs::write(&linux_config, remote(creds.to_str().unwrap(), "/")).unwrap();
     let linux_config = linux_config.to_str().unwrap();
-    let relay = Spawned::start(&["--config", linux_config, "serve"]);
-    let line = relay.wait_for("relay on", Duration::from_secs(20));
-    let port: u16 = line
-        .split_whitespace()
-        .find_map(|word| word.rsplit_once(':').and_then(|(_, p)| p.parse().ok()))
-        .unwrap_or_else(|| panic!("no port in {line:?}"));
-    let relay_address = format!("localhost:{port}");
+    let port = free_port();
+    let _server = start_server(linux_config, port, &[]);
+    let server_address = format!("localhost:{port}");
+    let trainer_token = creds.join("trainer.token");
     let run = dir.path().join("run");
     let mut trainer = Spawned::start(&[
         "--config",
@@ -273,8 +276,10 @@ swap = \"immediate\"
         "--device",
         "cpu",
         "trainer",
-        "--relay",
-        &relay_address,
+        "--server",
+        &server_address,
+        "--token-file",
+        trainer_token.to_str().unwrap(),
         "--out",
         run.to_str().unwrap(),
     ]);
@@ -297,8 +302,10 @@ swap = \"immediate\"
         "cpu",
         "worker",
         "--live",
-        "--relay",
-        &relay_address,
+        "--server",
+        &server_address,
+        "--token-file",
+        &windows_path(&creds.join("worker.token")),
         "--name",
         "windows",
     ]));

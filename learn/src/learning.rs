@@ -35,6 +35,10 @@ pub struct Counters {
     pub next_checkpoint: u64,
     /// The best evaluation so far, whose actor is the run's policy file.
     pub best: Option<Score>,
+    /// A remote trainer's place in the sample feed: the feed's sequence number of the last
+    /// sample batch in the memory (0: none). A resumed trainer reads on from the next one.
+    #[serde(default)]
+    pub feed_position: u64,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -1,18 +1,19 @@
 //! Remote training: workers next to the game stream samples, one trainer (a GPU
-//! server) learns from all of them and sends policy weights back, through a relay both can
-//! reach. gRPC (tonic) over TLS (rustls), a shared token on every call, typed protobuf messages
-//! (`proto/rtrl.proto`), a size limit on every message and a byte limit on every queue.
+//! server) learns from all of them and sends policy weights back, through a NATS server both
+//! can reach (`rtrl serve` runs `nats-server`). TLS (rustls), a credential per role, typed
+//! protobuf messages (`proto/rtrl.proto`), a size limit on every message and a byte limit on
+//! the samples' stream.
 //!
-//! - [`relay`]: `rtrl serve`, the relay: a bounded queue of sample batches and the newest
-//!   weights.
+//! - [`nats`]: subjects and streams, credentials, the server's config, connecting.
+//! - [`link`]: how a worker and a trainer reach each other: NATS, or channels in one process
+//!   (`rtrl train --live`).
 //! - [`worker`]: `rtrl worker`, an env driven with the newest weights it has, its samples
-//!   compressed ([`samples`]) and buffered (bounded) while the relay is away.
+//!   compressed ([`samples`]) and buffered (bounded) while the server is away.
 //! - [`trainer`]: `rtrl trainer`, the replay memory rebuilt from the samples, updates, weight
 //!   broadcasts ([`weights`]) and checkpoints.
-//! - [`connection`]: credentials, TLS, the token, reconnecting with backoff.
 
-pub mod connection;
-pub mod relay;
+pub mod link;
+pub mod nats;
 pub mod samples;
 #[cfg(feature = "trainer")]
 pub mod trainer;
@@ -23,22 +24,24 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-pub use connection::{Credentials, Transport, generate_certificate, new_token};
-pub use relay::{Relay, RelayHandle};
+pub use link::WorkerLink;
+#[cfg(feature = "trainer")]
+pub use link::{TrainerLink, in_process};
+pub use nats::{Credentials, Role, Transport, generate_credentials, new_token};
 pub use samples::{SampleDecoder, SampleEncoder};
 #[cfg(feature = "trainer")]
 pub use trainer::RemoteTrainer;
 pub use worker::{WorkerEvent, WorkerReport, WorkerSettings};
 
-/// The generated protocol types and gRPC stubs.
+/// The generated protocol types.
 #[allow(clippy::all, missing_docs)]
 pub mod proto {
-    tonic::include_proto!("rtrl.remote.v1");
+    include!(concat!(env!("OUT_DIR"), "/rtrl.remote.v1.rs"));
 }
 
-/// The protocol version every peer sends in its hello; bump it on any change an older peer
-/// would misread.
-pub const PROTOCOL: u32 = 1;
+/// The protocol version of every hello, sample batch and weights message; bump it on any
+/// change an older peer would misread. (2: NATS instead of rtrl's gRPC relay.)
+pub const PROTOCOL: u32 = 2;
 /// This build's version, for messages.
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 
@@ -53,26 +56,45 @@ pub enum Swap {
     Immediate,
 }
 
+/// NATS caps a message at 64 MiB.
+const NATS_MAX_PAYLOAD: usize = 64 << 20;
+
 /// `[remote]` in the config: addresses, credentials, limits and the workers' batching.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RemoteConfig {
-    /// Where `rtrl serve` listens.
+    /// Where `rtrl serve`'s NATS server listens (host:port).
     pub listen: String,
-    /// The relay `rtrl trainer` and `rtrl worker` connect to (host:port; the host must be a
-    /// name or address in the relay's certificate).
-    pub relay: String,
-    /// The file holding the shared token (one line); `RTRL_TOKEN` in the environment wins.
+    /// The server `rtrl trainer` and `rtrl worker` connect to (host:port; the host must be a
+    /// name or address in the server's certificate).
+    pub server: String,
+    /// The file holding this peer's token (one line): the worker token on a worker, the
+    /// trainer token on the trainer. `RTRL_TOKEN` in the environment wins.
     pub token_file: Option<PathBuf>,
-    /// The relay's certificate (PEM): the relay presents it, the others trust it.
+    /// `rtrl serve` only: the token files of the two roles.
+    pub worker_token_file: Option<PathBuf>,
+    pub trainer_token_file: Option<PathBuf>,
+    /// The server's certificate (PEM): the server presents it, the others trust it.
     pub cert: Option<PathBuf>,
-    /// The relay's private key (PEM), `rtrl serve` only.
+    /// The server's private key (PEM), `rtrl serve` only.
     pub key: Option<PathBuf>,
-    /// The largest message any peer accepts (bytes): checked before it is read.
+    /// `rtrl serve`: the folder of the server's config and JetStream's files.
+    pub store: PathBuf,
+    /// `rtrl serve`: the NATS server program (Debian's package: `nats-server`).
+    pub nats_server: PathBuf,
+    /// The largest message the server accepts (bytes, at most NATS's 64 MiB): checked before
+    /// it is read.
     pub max_message_bytes: usize,
-    /// Sample batches the relay holds for the trainer (bytes); past it the oldest are dropped.
-    pub relay_queue_bytes: usize,
-    /// Steps a worker keeps while the relay is away; past it the oldest are dropped.
+    /// Sample batches the server holds for the trainer (bytes); past it the oldest are
+    /// discarded (the trainer counts them).
+    pub queue_bytes: usize,
+    /// Connections the server takes at once.
+    pub max_connections: usize,
+    /// Seconds a new connection has to finish TLS and authenticate before it is closed.
+    pub auth_timeout: f64,
+    /// Seconds a write to a client may take before the server closes it (a stalled reader).
+    pub write_deadline: f64,
+    /// Steps a worker keeps while the server is away; past it the oldest are dropped.
     pub worker_buffer_steps: usize,
     /// A worker sends its samples every this many steps, at each episode end, and at least
     /// every `batch_seconds`.
@@ -90,13 +112,20 @@ pub struct RemoteConfig {
 impl Default for RemoteConfig {
     fn default() -> Self {
         Self {
-            listen: "0.0.0.0:7700".into(),
-            relay: "localhost:7700".into(),
+            listen: "0.0.0.0:4222".into(),
+            server: "localhost:4222".into(),
             token_file: None,
+            worker_token_file: None,
+            trainer_token_file: None,
             cert: None,
             key: None,
-            max_message_bytes: 64 << 20,
-            relay_queue_bytes: 256 << 20,
+            store: "rtrl-serve".into(),
+            nats_server: "nats-server".into(),
+            max_message_bytes: NATS_MAX_PAYLOAD,
+            queue_bytes: 256 << 20,
+            max_connections: 1024,
+            auth_timeout: 2.0,
+            write_deadline: 10.0,
             worker_buffer_steps: 100_000,
             batch_steps: 100,
             batch_seconds: 0.5,
@@ -110,16 +139,25 @@ impl Default for RemoteConfig {
 
 impl RemoteConfig {
     pub fn validate(&self) -> Result<(), RemoteError> {
-        if self.max_message_bytes < 1024 || self.relay_queue_bytes < self.max_message_bytes {
+        if self.max_message_bytes < 1024
+            || self.max_message_bytes > NATS_MAX_PAYLOAD
+            || self.queue_bytes < self.max_message_bytes
+            || self.queue_bytes > i64::MAX as usize
+        {
             return Err(RemoteError::Setup(format!(
-                "[remote] max_message_bytes = {} must be ≥ 1024 and relay_queue_bytes = {} at \
-                 least as large",
-                self.max_message_bytes, self.relay_queue_bytes
+                "[remote] max_message_bytes = {} must lie in [1024, 64 MiB] and queue_bytes = {} \
+                 be at least as large",
+                self.max_message_bytes, self.queue_bytes
             )));
         }
-        if self.worker_buffer_steps == 0 || self.batch_steps == 0 || self.publish_every == 0 {
+        if self.worker_buffer_steps == 0
+            || self.batch_steps == 0
+            || self.publish_every == 0
+            || self.max_connections == 0
+        {
             return Err(RemoteError::Setup(
-                "[remote] worker_buffer_steps, batch_steps and publish_every must be positive"
+                "[remote] worker_buffer_steps, batch_steps, publish_every and max_connections \
+                 must be positive"
                     .into(),
             ));
         }
@@ -128,12 +166,19 @@ impl RemoteConfig {
         let waits_valid = wait(self.batch_seconds)
             && wait(self.backoff_initial)
             && wait(self.backoff_max)
-            && self.backoff_max >= self.backoff_initial;
+            && self.backoff_max >= self.backoff_initial
+            && wait(self.auth_timeout)
+            && wait(self.write_deadline);
         if !waits_valid {
             return Err(RemoteError::Setup(format!(
-                "[remote] batch_seconds = {:?}, backoff_initial = {:?} and backoff_max = {:?} must lie \
-                 in (0, 3600] seconds, backoff_max at least backoff_initial",
-                self.batch_seconds, self.backoff_initial, self.backoff_max
+                "[remote] batch_seconds = {:?}, backoff_initial = {:?}, backoff_max = {:?}, \
+                 auth_timeout = {:?} and write_deadline = {:?} must lie in (0, 3600] seconds, \
+                 backoff_max at least backoff_initial",
+                self.batch_seconds,
+                self.backoff_initial,
+                self.backoff_max,
+                self.auth_timeout,
+                self.write_deadline
             )));
         }
         Ok(())
@@ -150,10 +195,13 @@ pub enum RemoteError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("the relay at {address} refused this client's token (check token_file / RTRL_TOKEN)")]
-    Unauthenticated { address: String },
     #[error(
-        "protocol mismatch: this rtrl {ours_version} speaks protocol {ours}, the relay \
+        "the server at {address} refused this client's {role} token (check token_file / \
+         RTRL_TOKEN: a {role} needs the {role} token)"
+    )]
+    Unauthenticated { address: String, role: &'static str },
+    #[error(
+        "protocol mismatch: this rtrl {ours_version} speaks protocol {ours}, the trainer \
          (rtrl {theirs_version}) {theirs}: run the same rtrl version on every machine"
     )]
     Version {
@@ -162,18 +210,14 @@ pub enum RemoteError {
         theirs: u32,
         theirs_version: String,
     },
-    #[error("the relay's weights do not fit this worker: {0}")]
+    #[error("the trainer's weights do not fit this worker: {0}")]
     Shape(String),
     #[error("a sample batch does not decode: {0}")]
     Samples(String),
     #[error("weights do not decode: {0}")]
     Weights(String),
-    #[error("relay call failed: {0}")]
-    Call(#[from] tonic::Status),
-    #[error("the relay at {address} cannot be reached: {reason}")]
+    #[error("the server at {address} cannot be reached: {reason}")]
     Unreachable { address: String, reason: String },
-    #[error("serving on {address}: {reason}")]
-    Serve { address: String, reason: String },
     #[error(transparent)]
     Env(#[from] env::EnvError),
     #[cfg(feature = "trainer")]
@@ -182,4 +226,11 @@ pub enum RemoteError {
     #[cfg(feature = "trainer")]
     #[error(transparent)]
     Checkpoint(#[from] learn::CheckpointError),
+}
+
+impl RemoteError {
+    /// Worth trying again later (the server is away), not a refusal.
+    pub fn is_transient(&self) -> bool {
+        matches!(self, RemoteError::Unreachable { .. })
+    }
 }

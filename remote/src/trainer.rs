@@ -1,19 +1,24 @@
 //! `rtrl trainer`: learns from every worker's samples. The samples are rebuilt in the replay
 //! memory of a [`Learning`] (the same learner, memory, schedule and checkpoints as
 //! `rtrl train`), updates follow `[train] updates_per_step` per received step, and every
-//! `[remote] publish_every` updates the actor is broadcast. The relay's weights are checked
-//! every 2 s, so a restarted relay gets them again at once.
+//! `[remote] publish_every` updates the actor is broadcast. Over NATS the checkpoint keeps the
+//! feed's position, and a resumed trainer reads on after it: samples it had acknowledged but
+//! not yet checkpointed come again from the stream.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use async_nats::jetstream;
+use prost::Message;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tokio::sync::{mpsc, watch};
+use tokio::sync::{Notify, mpsc, watch};
+use tokio_stream::StreamExt;
 
-use super::connection::{self, Backoff, Client, Credentials, classify};
-use super::proto::{PullRequest, Role, SampleBatch, StatsRequest, Weights};
+use super::link::{InProcessTrainer, TrainerLink};
+use super::nats::{self, Backoff, Connection, Credentials, Role};
+use super::proto::{SampleBatch, Weights};
 use super::samples::SampleDecoder;
 use super::{RemoteConfig, RemoteError, weights};
 use learn::run_folder::POLICY_FILE;
@@ -23,7 +28,7 @@ use policy::InputShape;
 /// What the trainer tells its caller besides [`TrainEvent`]s.
 pub enum TrainerEvent<'a> {
     Train(TrainEvent<'a>),
-    /// The actor was handed to the relay as this version.
+    /// The actor was handed to the workers as this version.
     Published(u64),
     /// A batch that does not fit this run, discarded.
     Rejected {
@@ -34,12 +39,10 @@ pub enum TrainerEvent<'a> {
     Disconnected(&'a str),
 }
 
-/// How the trainer reaches the relay.
+/// The trainer's name, `[remote]` and seed.
 #[derive(Clone, Debug)]
 pub struct TrainerSettings {
     pub name: String,
-    pub relay: String,
-    pub credentials: Credentials,
     pub config: RemoteConfig,
     /// Seeds the sampling of batches.
     pub seed: u64,
@@ -58,6 +61,12 @@ enum Status {
     Connected,
     Disconnected(String),
     Fatal(RemoteError),
+}
+
+/// A sample batch as it came: its place in the feed, and the batch or why it is unreadable.
+struct Arrival {
+    sequence: u64,
+    batch: Result<SampleBatch, String>,
 }
 
 impl RemoteTrainer {
@@ -84,10 +93,11 @@ impl RemoteTrainer {
     }
 
     /// Learns until `[train] steps` samples have arrived or `stop` is raised; checkpoints on
-    /// the way and at the end (the policy file is the latest actor). Fails on a refused token
-    /// or a protocol mismatch; a relay that is away is waited for.
+    /// the way and at the end (the policy file is the latest actor). Fails on a refused token;
+    /// a server that is away is waited for.
     pub fn run(
         &mut self,
+        link: TrainerLink,
         stop: &AtomicBool,
         mut on_event: impl FnMut(TrainerEvent<'_>),
     ) -> Result<(), RemoteError> {
@@ -96,11 +106,28 @@ impl RemoteTrainer {
             .enable_all()
             .build()
             .map_err(|e| RemoteError::Setup(format!("starting the network runtime: {e}")))?;
-        let (batches, mut arrivals) = mpsc::channel(16);
+        let (arrived, mut arrivals) = mpsc::channel(16);
         let (status, mut statuses) = mpsc::unbounded_channel();
-        let (newest, published) = watch::channel(None);
-        runtime.spawn(pull(self.settings.clone(), batches, status.clone()));
-        runtime.spawn(publish(self.settings.clone(), published, status));
+        let newest = match link {
+            TrainerLink::Nats {
+                server,
+                credentials,
+            } => {
+                let (newest, published) = watch::channel(None);
+                let feed = Feed {
+                    settings: self.settings.clone(),
+                    server,
+                    credentials,
+                    after: self.learning.counters().feed_position,
+                };
+                runtime.spawn(nats_network(feed, arrived, published, status));
+                newest
+            }
+            TrainerLink::InProcess(InProcessTrainer { samples, weights }) => {
+                runtime.spawn(in_process_feed(samples, arrived));
+                weights
+            }
+        };
         let publish_every = self.settings.config.publish_every as u64;
         if self.learning.counters().updates > 0 {
             self.publish(&newest, &mut on_event)?;
@@ -127,9 +154,9 @@ impl RemoteTrainer {
             let wait = runtime.block_on(async {
                 tokio::time::timeout(Duration::from_millis(100), arrivals.recv()).await
             });
-            let Ok(Some(batch)) = wait else { continue };
+            let Ok(Some(arrival)) = wait else { continue };
             let published_before = self.learning.counters().updates / publish_every;
-            self.learn(&batch, &mut reports, &mut on_event);
+            self.learn(arrival, &mut reports, &mut on_event);
             self.learning.counters_mut().wall_seconds =
                 wall_before + session.elapsed().as_secs_f64();
             let counters = self.learning.counters();
@@ -147,19 +174,32 @@ impl RemoteTrainer {
         }
         self.checkpoint(&mut on_event)?;
         self.publish(&newest, &mut on_event)?;
-        // The last weights get a moment to reach the relay.
+        // The last weights get a moment to reach the server.
         std::thread::sleep(Duration::from_millis(300));
         runtime.shutdown_timeout(Duration::from_secs(1));
         Ok(())
     }
 
-    /// One batch into the memory, its episodes reported, the updates it owes made.
+    /// One batch into the memory, its episodes reported, the updates it owes made; the feed's
+    /// position moves past it either way.
     fn learn(
         &mut self,
-        batch: &SampleBatch,
+        arrival: Arrival,
         reports: &mut UpdateReports,
         on_event: &mut impl FnMut(TrainerEvent<'_>),
     ) {
+        self.learning.counters_mut().feed_position = arrival.sequence;
+        let batch = match arrival.batch {
+            Ok(batch) => batch,
+            Err(reason) => {
+                on_event(TrainerEvent::Rejected {
+                    worker: "?",
+                    reason,
+                });
+                return;
+            }
+        };
+        let batch = &batch;
         let runs = match self.decoder.decode(batch) {
             Ok(runs) => runs,
             Err(error) => {
@@ -244,126 +284,208 @@ impl RemoteTrainer {
     }
 }
 
-async fn connect(settings: &TrainerSettings) -> Result<Client, RemoteError> {
-    connection::connect(
-        &settings.relay,
-        &settings.credentials,
-        &settings.config,
-        Role::Trainer,
-        &settings.name,
-    )
-    .await
+/// Where the trainer's NATS feed comes from and where it starts.
+struct Feed {
+    settings: TrainerSettings,
+    server: String,
+    credentials: Credentials,
+    /// The feed's position the memory holds up to (0: a new run).
+    after: u64,
 }
 
-/// Streams the relay's sample batches into `batches`, reconnecting with backoff.
-async fn pull(
-    settings: TrainerSettings,
-    batches: mpsc::Sender<SampleBatch>,
+/// The trainer's network over NATS: connects (retrying while the server is away), answers
+/// hellos, consumes the samples and publishes the weights on one connection, and reports what
+/// happens to it.
+async fn nats_network(
+    feed: Feed,
+    arrived: mpsc::Sender<Arrival>,
+    published: watch::Receiver<Option<Arc<Weights>>>,
     status: mpsc::UnboundedSender<Status>,
 ) {
-    let mut backoff = Backoff::new(&settings.config);
+    let config = &feed.settings.config;
+    let mut backoff = Backoff::new(config);
     let mut down = false;
-    loop {
-        let stream = async {
-            connect(&settings)
-                .await?
-                .pull_samples(PullRequest {})
-                .await
-                .map(tonic::Response::into_inner)
-                .map_err(|status| classify(status, &settings.relay))
-        };
-        match stream.await {
-            Ok(mut stream) => {
-                backoff.succeeded();
-                if down {
-                    down = false;
-                    let _ = status.send(Status::Connected);
-                }
-                loop {
-                    match stream.message().await {
-                        Ok(Some(batch)) => {
-                            if batches.send(batch).await.is_err() {
-                                return;
-                            }
-                        }
-                        Ok(None) => break,
-                        Err(error) => {
-                            let error = classify(error, &settings.relay);
-                            if !error.is_transient() {
-                                let _ = status.send(Status::Fatal(error));
-                                return;
-                            }
-                            break;
-                        }
-                    }
-                }
-            }
+    let Connection {
+        client,
+        events: mut connection_events,
+    } = loop {
+        match nats::connect(&feed.server, &feed.credentials, config, &feed.settings.name).await {
+            Ok(connection) => break connection,
             Err(error) if error.is_transient() => {
                 if !down {
                     down = true;
                     let _ = status.send(Status::Disconnected(error.to_string()));
                 }
-            }
-            Err(error) => {
-                let _ = status.send(Status::Fatal(error));
-                return;
-            }
-        }
-        tokio::time::sleep(backoff.failed()).await;
-    }
-}
-
-/// Keeps the relay's weights the newest in `newest`: sends each new version, and checks every
-/// 2 s that the relay still has it (a restarted relay has none).
-async fn publish(
-    settings: TrainerSettings,
-    mut newest: watch::Receiver<Option<Arc<Weights>>>,
-    status: mpsc::UnboundedSender<Status>,
-) {
-    let mut backoff = Backoff::new(&settings.config);
-    let mut client: Option<Client> = None;
-    let mut sent: Option<(u64, u64)> = None;
-    loop {
-        let current = newest.borrow_and_update().clone();
-        let result = async {
-            let client = match &mut client {
-                Some(client) => client,
-                None => client.insert(connect(&settings).await?),
-            };
-            if let Some(weights) = &current {
-                let relay_has = client
-                    .stats(StatsRequest {})
-                    .await
-                    .map_err(|s| classify(s, &settings.relay))?
-                    .into_inner()
-                    .weights_version;
-                if sent != Some((weights.run, weights.version)) || relay_has != weights.version {
-                    client
-                        .publish_weights((**weights).clone())
-                        .await
-                        .map_err(|s| classify(s, &settings.relay))?;
-                    sent = Some((weights.run, weights.version));
-                }
-            }
-            Ok::<(), RemoteError>(())
-        }
-        .await;
-        match result {
-            Ok(()) => {
-                backoff.succeeded();
-                tokio::select! {
-                    changed = newest.changed() => if changed.is_err() { return },
-                    () = tokio::time::sleep(Duration::from_secs(2)) => {}
-                }
-            }
-            Err(error) if error.is_transient() => {
-                client = None;
                 tokio::time::sleep(backoff.failed()).await;
             }
             Err(error) => {
                 let _ = status.send(Status::Fatal(error));
                 return;
             }
+        }
+    };
+    if down {
+        down = false;
+        let _ = status.send(Status::Connected);
+    }
+    let jetstream = jetstream::new(client.clone());
+    let reconnected = Arc::new(Notify::new());
+    tokio::spawn(nats::answer_hellos(client));
+    tokio::spawn(consume(
+        jetstream.clone(),
+        config.clone(),
+        feed.after,
+        arrived,
+    ));
+    tokio::spawn(publish(
+        jetstream,
+        config.clone(),
+        published,
+        reconnected.clone(),
+        status.clone(),
+    ));
+    while let Some(event) = connection_events.recv().await {
+        if let Some(error) = nats::refusal(&event, &feed.server, Role::Trainer) {
+            let _ = status.send(Status::Fatal(error));
+            return;
+        }
+        match event {
+            async_nats::Event::Disconnected if !down => {
+                down = true;
+                let reason = format!("the connection to {} dropped", feed.server);
+                let _ = status.send(Status::Disconnected(reason));
+            }
+            async_nats::Event::Connected if down => {
+                down = false;
+                let _ = status.send(Status::Connected);
+                reconnected.notify_one();
+            }
+            event => tracing::debug!(%event, "connection event"),
+        }
+    }
+}
+
+/// Streams the samples into `arrived` in the stream's order, acknowledging each once it is
+/// handed over; counts the batches the stream discarded before the trainer read them.
+async fn consume(
+    jetstream: jetstream::Context,
+    config: RemoteConfig,
+    mut after: u64,
+    arrived: mpsc::Sender<Arrival>,
+) {
+    let mut backoff = Backoff::new(&config);
+    let mut discarded = 0;
+    loop {
+        let messages = match nats::sample_consumer(&jetstream, &config, after).await {
+            Ok(consumer) => consumer.messages().await.map_err(|e| e.to_string()),
+            Err(reason) => Err(reason),
+        };
+        let mut messages = match messages {
+            Ok(messages) => messages,
+            Err(reason) => {
+                tracing::debug!(reason, "no sample feed yet");
+                tokio::time::sleep(backoff.failed()).await;
+                continue;
+            }
+        };
+        backoff.succeeded();
+        while let Some(message) = messages.next().await {
+            let message = match message {
+                Ok(message) => message,
+                Err(error) => {
+                    tracing::debug!(%error, "the sample feed broke off: reading on");
+                    break;
+                }
+            };
+            let Ok(sequence) = message.info().map(|info| info.stream_sequence) else {
+                continue;
+            };
+            if sequence <= after {
+                continue;
+            }
+            if after > 0 && sequence > after + 1 {
+                discarded += sequence - after - 1;
+                tracing::warn!(
+                    batches = sequence - after - 1,
+                    total = discarded,
+                    "the server discarded sample batches before the trainer read them \
+                     ([remote] queue_bytes): the trainer is behind"
+                );
+            }
+            let batch = nats::check_protocol(message.headers.as_ref()).and_then(|()| {
+                SampleBatch::decode(message.payload.clone()).map_err(|e| e.to_string())
+            });
+            if arrived.send(Arrival { sequence, batch }).await.is_err() {
+                return;
+            }
+            after = sequence;
+            if let Err(error) = message.ack().await {
+                tracing::debug!(%error, "acknowledging a batch");
+            }
+        }
+        tokio::time::sleep(backoff.failed()).await;
+    }
+}
+
+/// Publishes each new actor on `rtrl.weights` (the stream keeps the newest for late workers),
+/// and the newest again after a reconnection (the server may have lost it). Weights larger
+/// than the server takes stop the run.
+async fn publish(
+    jetstream: jetstream::Context,
+    config: RemoteConfig,
+    mut newest: watch::Receiver<Option<Arc<Weights>>>,
+    reconnected: Arc<Notify>,
+    status: mpsc::UnboundedSender<Status>,
+) {
+    let mut backoff = Backoff::new(&config);
+    let mut sent: Option<(u64, u64)> = None;
+    loop {
+        let current = newest.borrow_and_update().clone();
+        if let Some(weights) = current
+            && sent != Some((weights.run, weights.version))
+        {
+            match nats::store_weights(&jetstream, &weights).await {
+                Ok(_) => {
+                    sent = Some((weights.run, weights.version));
+                    backoff.succeeded();
+                }
+                Err(error)
+                    if error.kind() == jetstream::context::PublishErrorKind::MaxPayloadExceeded =>
+                {
+                    let _ = status.send(Status::Fatal(RemoteError::Setup(format!(
+                        "the policy's weights do not fit in a message ({error}): raise [remote] \
+                         max_message_bytes on the server and here"
+                    ))));
+                    return;
+                }
+                Err(error) => {
+                    tracing::debug!(%error, "publishing the weights: trying again");
+                    if error.kind() == jetstream::context::PublishErrorKind::StreamNotFound {
+                        let _ = nats::declare_streams(&jetstream, &config).await;
+                    }
+                    tokio::time::sleep(backoff.failed()).await;
+                    continue;
+                }
+            }
+        }
+        tokio::select! {
+            changed = newest.changed() => if changed.is_err() { return },
+            () = reconnected.notified() => sent = None,
+        }
+    }
+}
+
+/// An in-process link's feed: the worker's batches, numbered as they come.
+async fn in_process_feed(mut samples: mpsc::Receiver<SampleBatch>, arrived: mpsc::Sender<Arrival>) {
+    let mut sequence = 0;
+    while let Some(batch) = samples.recv().await {
+        sequence += 1;
+        let arrival = Arrival {
+            sequence,
+            batch: Ok(batch),
+        };
+        if arrived.send(arrival).await.is_err() {
+            return;
         }
     }
 }

@@ -1,21 +1,25 @@
 //! `rtrl worker`: drives an env (SimEnv or the live game) with the newest policy it has and
-//! streams its samples to the relay. The network lives on its own threads: the env loop never
-//! waits for it. While the relay is away the worker keeps driving, buffers its batches up to
-//! `worker_buffer_steps` (dropping the oldest, counted), and reconnects with backoff; weights
-//! that arrive are built into a policy off the loop and swapped in between episodes (or at the
-//! next step, `swap = "immediate"`).
+//! streams its samples to the trainer (through NATS, or in-process). The network lives on its
+//! own threads: the env loop never waits for it. While the server is away the worker keeps
+//! driving, buffers its batches up to `worker_buffer_steps` (dropping the oldest, counted), and
+//! reconnects with backoff; weights that arrive are built into a policy off the loop and
+//! swapped in between episodes (or at the next step, `swap = "immediate"`).
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
+use async_nats::jetstream::{self, context::PublishErrorKind};
+use prost::Message;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tokio::sync::Notify;
+use tokio::sync::{Notify, watch};
+use tokio_stream::StreamExt;
 
-use super::connection::{self, Backoff, Credentials, classify};
-use super::proto::{EpisodeSummary, Role, SampleBatch, WatchRequest};
+use super::link::{InProcessWorker, WorkerLink};
+use super::nats::{self, Backoff, Connection, Credentials, Role};
+use super::proto::{EpisodeSummary, SampleBatch, Weights};
 use super::samples::{OwnedStep, SampleDecoder, SampleEncoder};
 use super::{RemoteConfig, RemoteError, Swap, weights};
 use env::{Env, ObservationSpace};
@@ -24,11 +28,8 @@ use policy::{InputShape, Policy};
 /// What a worker needs besides its env.
 #[derive(Clone, Debug)]
 pub struct WorkerSettings {
-    /// How the relay and the trainer's logs call this worker.
+    /// How the server's and the trainer's logs call this worker.
     pub name: String,
-    /// The relay, host:port.
-    pub relay: String,
-    pub credentials: Credentials,
     pub config: RemoteConfig,
     /// Seeds episode k's reset and the policy's draws.
     pub seed: u64,
@@ -49,9 +50,9 @@ pub enum WorkerEvent<'a> {
         version: u64,
         updates: u64,
     },
-    /// The relay cannot be reached: driving on, buffering.
+    /// The server cannot be reached: driving on, buffering.
     Disconnected(&'a str),
-    /// The relay is back; the env loop drove this many steps while it was away.
+    /// The server is back; the env loop drove this many steps while it was away.
     Connected {
         steps_while_away: u64,
     },
@@ -75,7 +76,7 @@ pub struct WorkerReport {
     pub unsent_batches: usize,
 }
 
-/// Batches waiting for the relay, oldest first, at most `capacity` steps.
+/// Batches waiting for the server, oldest first, at most `capacity` steps.
 struct Outbox {
     batches: Mutex<VecDeque<(SampleBatch, usize)>>,
     arrived: Notify,
@@ -115,7 +116,7 @@ impl Outbox {
         }
     }
 
-    /// Removes batch `sequence` once the relay has it (unless it was dropped meanwhile).
+    /// Removes batch `sequence` once the server (or the in-process trainer) has it (unless it was dropped meanwhile).
     fn delivered(&self, sequence: u64) {
         let mut batches = self.batches.lock().expect("outbox lock");
         if batches.front().is_some_and(|(b, _)| b.sequence == sequence) {
@@ -142,11 +143,12 @@ enum NetEvent {
 }
 
 /// Drives `env` until `stop` is raised or `settings.episodes` are done, then pauses it (a live
-/// game: every key up) and sends what is buffered (for up to 10 s). Fails on an env error, a refused token, a protocol mismatch or
-/// weights of another shape.
+/// game: every key up) and sends what is buffered (for up to 10 s). Fails on an env error, a
+/// refused token, a protocol mismatch or weights of another shape.
 pub fn run<E: Env>(
     env: &mut E,
     settings: &WorkerSettings,
+    link: WorkerLink,
     stop: &AtomicBool,
     mut on_event: impl FnMut(WorkerEvent<'_>),
 ) -> Result<WorkerReport, RemoteError> {
@@ -165,8 +167,28 @@ pub fn run<E: Env>(
         sent: AtomicU64::new(0),
     });
     let (events, incoming) = mpsc::channel();
-    runtime.spawn(upload(settings.clone(), outbox.clone(), events.clone()));
-    runtime.spawn(watch(settings.clone(), space.clone(), action_dim, events));
+    let accept = Accept {
+        space: space.clone(),
+        action_dim,
+        events,
+        have: (0, 0),
+    };
+    match link {
+        WorkerLink::Nats {
+            server,
+            credentials,
+        } => runtime.spawn(nats_network(
+            settings.clone(),
+            server,
+            credentials,
+            outbox.clone(),
+            accept,
+        )),
+        WorkerLink::InProcess(InProcessWorker { samples, weights }) => {
+            runtime.spawn(in_process_upload(outbox.clone(), samples));
+            runtime.spawn(in_process_watch(weights, accept))
+        }
+    };
 
     let decoder = settings
         .verify_samples
@@ -200,7 +222,7 @@ pub fn run<E: Env>(
         *last_batch = Instant::now();
         Ok(())
     };
-    // The step count when the relay went away.
+    // The step count when the server went away.
     let mut away_since: Option<u64> = None;
     let mut drain = |arrived: &mut Option<(u64, u64, Box<Policy>)>,
                      steps: u64,
@@ -291,7 +313,7 @@ pub fn run<E: Env>(
             }
         }
     }
-    // Every key up before the slow part: what is still buffered gets 10 s to reach the relay.
+    // Every key up before the slow part: what is still buffered gets 10 s to reach the server.
     env.pause()?;
     let deadline = Instant::now() + Duration::from_secs(10);
     while outbox.len() > 0 && Instant::now() < deadline {
@@ -326,132 +348,219 @@ fn worker_reset_seed(seed: u64, episode: u64) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ episode
 }
 
-/// Sends the outbox's batches in order, reconnecting with backoff; a batch leaves the outbox
-/// only once the relay has it.
-async fn upload(settings: WorkerSettings, outbox: Arc<Outbox>, events: mpsc::Sender<NetEvent>) {
+/// Builds the weights that arrive into policies for the env loop, newest only.
+struct Accept {
+    space: ObservationSpace,
+    action_dim: usize,
+    events: mpsc::Sender<NetEvent>,
+    /// The (run, version) in hand.
+    have: (u64, u64),
+}
+
+impl Accept {
+    /// Hands `weights` to the env loop unless they are not newer; false once the loop is gone
+    /// or the weights cannot be used (the loop then stops on the error).
+    fn weights(&mut self, weights: &Weights) -> bool {
+        let (run, version) = (weights.run, weights.version);
+        if run == self.have.0 && version <= self.have.1 {
+            return true;
+        }
+        let event = match weights::policy(weights, &self.space, self.action_dim) {
+            Ok(policy) => {
+                self.have = (run, version);
+                NetEvent::Weights {
+                    version,
+                    updates: weights.updates,
+                    policy: Box::new(policy),
+                }
+            }
+            Err(error) => {
+                let _ = self.events.send(NetEvent::Fatal(error));
+                return false;
+            }
+        };
+        self.events.send(event).is_ok()
+    }
+
+    /// A weights message off the wire.
+    fn message(&mut self, headers: Option<&async_nats::HeaderMap>, payload: &[u8]) -> bool {
+        let weights = nats::check_protocol(headers)
+            .and_then(|()| Weights::decode(payload).map_err(|e| e.to_string()));
+        match weights {
+            Ok(weights) => self.weights(&weights),
+            Err(reason) => {
+                let _ = self
+                    .events
+                    .send(NetEvent::Fatal(RemoteError::Weights(reason)));
+                false
+            }
+        }
+    }
+
+    fn send(&self, event: NetEvent) {
+        let _ = self.events.send(event);
+    }
+}
+
+/// The worker's network over NATS: connects (retrying while the server is away), says hello,
+/// then uploads the outbox and follows the weights on one connection, and reports what
+/// happens to it.
+async fn nats_network(
+    settings: WorkerSettings,
+    server: String,
+    credentials: Credentials,
+    outbox: Arc<Outbox>,
+    accept: Accept,
+) {
     let mut backoff = Backoff::new(&settings.config);
-    let mut client = None;
-    let mut reported_down = false;
-    loop {
-        let batch = outbox.oldest().await;
-        let connected = match client.take() {
-            Some(connected) => Ok(connected),
-            None => {
-                connection::connect(
-                    &settings.relay,
-                    &settings.credentials,
-                    &settings.config,
-                    Role::Worker,
-                    &settings.name,
-                )
-                .await
-            }
-        };
-        let result = match connected {
-            Ok(mut connected) => {
-                let sequence = batch.sequence;
-                let sent = connected.push_samples(batch).await;
-                match sent {
-                    Ok(_) => {
-                        outbox.delivered(sequence);
-                        client = Some(connected);
-                        Ok(())
-                    }
-                    Err(status) if status.code() == tonic::Code::OutOfRange => {
-                        tracing::warn!(sequence, "the relay refused a batch as too large: dropped");
-                        outbox.delivered(sequence);
-                        client = Some(connected);
-                        Ok(())
-                    }
-                    Err(status) => Err(classify(status, &settings.relay)),
-                }
-            }
-            Err(error) => Err(error),
-        };
-        match result {
-            Ok(()) => {
-                backoff.succeeded();
-                if reported_down {
-                    reported_down = false;
-                    let _ = events.send(NetEvent::Connected);
-                }
-            }
+    let mut down = false;
+    let Connection {
+        client,
+        events: mut connection_events,
+    } = loop {
+        match nats::connect(&server, &credentials, &settings.config, &settings.name).await {
+            Ok(connection) => break connection,
             Err(error) if error.is_transient() => {
-                if !reported_down {
-                    reported_down = true;
-                    let _ = events.send(NetEvent::Disconnected(error.to_string()));
+                if !down {
+                    down = true;
+                    accept.send(NetEvent::Disconnected(error.to_string()));
                 }
                 tokio::time::sleep(backoff.failed()).await;
             }
+            Err(error) => return accept.send(NetEvent::Fatal(error)),
+        }
+    };
+    if let Err(error) = nats::hello(&client, &settings.name).await {
+        return accept.send(NetEvent::Fatal(error));
+    }
+    if down {
+        down = false;
+        accept.send(NetEvent::Connected);
+    }
+    let events = accept.events.clone();
+    let reconnected = Arc::new(Notify::new());
+    tokio::spawn(upload(client.clone(), settings, outbox));
+    tokio::spawn(follow_weights(client, reconnected.clone(), accept));
+    while let Some(event) = connection_events.recv().await {
+        if let Some(error) = nats::refusal(&event, &server, Role::Worker) {
+            let _ = events.send(NetEvent::Fatal(error));
+            return;
+        }
+        match event {
+            async_nats::Event::Disconnected if !down => {
+                down = true;
+                let reason = format!("the connection to {server} dropped");
+                let _ = events.send(NetEvent::Disconnected(reason));
+            }
+            async_nats::Event::Connected if down => {
+                down = false;
+                let _ = events.send(NetEvent::Connected);
+                reconnected.notify_one();
+            }
+            event => tracing::debug!(%event, "connection event"),
+        }
+    }
+}
+
+/// Publishes the outbox's batches in order; a batch leaves the outbox only once the samples'
+/// stream has it (a retried batch is stored once: its message id is unique to this process).
+async fn upload(client: async_nats::Client, settings: WorkerSettings, outbox: Arc<Outbox>) {
+    let jetstream = jetstream::new(client);
+    let mut backoff = Backoff::new(&settings.config);
+    let process: u64 = rand::random();
+    let mut warned = false;
+    loop {
+        let batch = outbox.oldest().await;
+        let sequence = batch.sequence;
+        let id = format!("{}-{process:x}-{sequence}", settings.name);
+        match nats::store_samples(&jetstream, &batch, &id).await {
+            Ok(_) => {
+                outbox.delivered(sequence);
+                backoff.succeeded();
+                warned = false;
+            }
+            Err(error) if error.kind() == PublishErrorKind::MaxPayloadExceeded => {
+                tracing::warn!(sequence, %error, "a batch larger than the server takes: dropped");
+                outbox.delivered(sequence);
+            }
             Err(error) => {
-                let _ = events.send(NetEvent::Fatal(error));
-                return;
+                if !warned {
+                    warned = true;
+                    let hint = if error.kind() == PublishErrorKind::StreamNotFound {
+                        " (no trainer has declared the samples' stream yet)"
+                    } else {
+                        ""
+                    };
+                    tracing::warn!(%error, "samples not stored{hint}: buffering and retrying");
+                }
+                tokio::time::sleep(backoff.failed()).await;
             }
         }
     }
 }
 
-/// Follows the relay's weights, building each new version into a policy for the env loop.
-async fn watch(
-    settings: WorkerSettings,
-    space: ObservationSpace,
-    action_dim: usize,
-    events: mpsc::Sender<NetEvent>,
-) {
-    let mut backoff = Backoff::new(&settings.config);
-    let mut have = (0, 0);
+/// Follows `rtrl.weights`: the newest weights at once (and again after each reconnection),
+/// then every new version as it is published.
+async fn follow_weights(client: async_nats::Client, reconnected: Arc<Notify>, mut accept: Accept) {
+    let mut published = match client.subscribe(nats::WEIGHTS_SUBJECT).await {
+        Ok(subscription) => subscription,
+        Err(error) => {
+            let reason = format!("subscribing to the weights: {error}");
+            return accept.send(NetEvent::Fatal(RemoteError::Setup(reason)));
+        }
+    };
+    let stream = jetstream::new(client)
+        .get_stream_no_info(nats::WEIGHTS_STREAM)
+        .await;
     loop {
-        let stream = async {
-            let mut client = connection::connect(
-                &settings.relay,
-                &settings.credentials,
-                &settings.config,
-                Role::Worker,
-                &settings.name,
-            )
-            .await?;
-            let request = WatchRequest {
-                run: have.0,
-                have_version: have.1,
-            };
-            client
-                .watch_weights(request)
+        // The newest the stream keeps: none yet is no error (no trainer has published).
+        if let Ok(stream) = &stream
+            && let Ok(newest) = stream
+                .direct_get_last_for_subject(nats::WEIGHTS_SUBJECT)
                 .await
-                .map(tonic::Response::into_inner)
-                .map_err(|status| classify(status, &settings.relay))
-        };
-        let mut stream = match stream.await {
-            Ok(stream) => stream,
-            Err(error) if error.is_transient() => {
-                tokio::time::sleep(backoff.failed()).await;
-                continue;
-            }
-            Err(error) => {
-                let _ = events.send(NetEvent::Fatal(error));
-                return;
-            }
-        };
-        backoff.succeeded();
-        while let Ok(Some(weights)) = stream.message().await {
-            match weights::policy(&weights, &space, action_dim) {
-                Ok(policy) => {
-                    have = (weights.run, weights.version);
-                    let event = NetEvent::Weights {
-                        version: weights.version,
-                        updates: weights.updates,
-                        policy: Box::new(policy),
-                    };
-                    if events.send(event).is_err() {
-                        return;
+            && !accept.message(Some(&newest.headers), &newest.payload)
+        {
+            return;
+        }
+        loop {
+            tokio::select! {
+                message = published.next() => match message {
+                    Some(message) => {
+                        if !accept.message(message.headers.as_ref(), &message.payload) {
+                            return;
+                        }
                     }
-                }
-                Err(error) => {
-                    let _ = events.send(NetEvent::Fatal(error));
-                    return;
-                }
+                    None => return,
+                },
+                () = reconnected.notified() => break,
             }
         }
-        tracing::debug!("the weights stream ended: reconnecting");
-        tokio::time::sleep(backoff.failed()).await;
+    }
+}
+
+/// An in-process link's upload: the outbox's batches into the trainer's channel, in order.
+async fn in_process_upload(outbox: Arc<Outbox>, samples: tokio::sync::mpsc::Sender<SampleBatch>) {
+    loop {
+        let batch = outbox.oldest().await;
+        let sequence = batch.sequence;
+        if samples.send(batch).await.is_err() {
+            return;
+        }
+        outbox.delivered(sequence);
+    }
+}
+
+/// An in-process link's weights: each new one the trainer hands over.
+async fn in_process_watch(mut weights: watch::Receiver<Option<Arc<Weights>>>, mut accept: Accept) {
+    loop {
+        let newest = weights.borrow_and_update().clone();
+        if let Some(newest) = newest
+            && !accept.weights(&newest)
+        {
+            return;
+        }
+        if weights.changed().await.is_err() {
+            return;
+        }
     }
 }

@@ -5,7 +5,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use env::{ActionSpace, Env, EnvError, Info, Observation, ObservationSpace, Pendulum, Step};
-use remote::{Credentials, RemoteConfig, Transport, WorkerSettings, new_token, worker};
+use remote::{
+    Credentials, RemoteConfig, Role, Transport, WorkerLink, WorkerSettings, new_token, worker,
+};
 
 /// The pendulum, raising `stop` after `stop_after` steps and noting when it was paused.
 struct PausedWhen<'a> {
@@ -43,18 +45,21 @@ impl Env for PausedWhen<'_> {
 
 #[test]
 fn a_stopped_worker_lets_go_of_the_controls_before_it_drains_its_buffer() {
-    // Nothing listens on the relay's address: every batch stays buffered, and the drain
+    // Nothing listens on the server's address: every batch stays buffered, and the drain
     // waits its whole 10 s.
     let unused = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    let relay = unused.local_addr().unwrap().to_string();
+    let server = unused.local_addr().unwrap().to_string();
     drop(unused);
-    let settings = WorkerSettings {
-        name: "stopped".into(),
-        relay,
+    let link = WorkerLink::Nats {
+        server,
         credentials: Credentials {
+            role: Role::Worker,
             token: new_token(),
             transport: Transport::Insecure,
         },
+    };
+    let settings = WorkerSettings {
+        name: "stopped".into(),
         config: RemoteConfig::default(),
         seed: 0,
         max_rate: None,
@@ -70,7 +75,7 @@ fn a_stopped_worker_lets_go_of_the_controls_before_it_drains_its_buffer() {
         stopped_at: None,
         paused_at: None,
     };
-    let report = worker::run(&mut env, &settings, &stop, |_| {}).unwrap();
+    let report = worker::run(&mut env, &settings, link, &stop, |_| {}).unwrap();
     let returned = Instant::now();
     assert_eq!(report.steps, 50);
     assert!(report.unsent_batches > 0, "{report:?}");

@@ -337,3 +337,30 @@ pub fn oval_policy() -> &'static (tempfile::TempDir, std::path::PathBuf, std::pa
         (dir, config, run)
     })
 }
+
+/// A loopback port nothing listens on (free when asked).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// `rtrl serve` (which becomes `nats-server`: its PID is the server's) listening on `port`,
+/// waited for until it takes connections.
+pub fn start_server(config: &str, port: u16, extra: &[&str]) -> Spawned {
+    let listen = format!("127.0.0.1:{port}");
+    let mut args = vec!["--config", config, "serve", "--listen", &listen];
+    args.extend(extra);
+    let mut server = Spawned::start(&args);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while std::net::TcpStream::connect(&listen).is_err() {
+        if let Some(status) = server.process.0.try_wait().unwrap() {
+            panic!("rtrl serve exited ({status}; its stderr is above)");
+        }
+        assert!(Instant::now() < deadline, "the server did not listen");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    server
+}
