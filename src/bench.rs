@@ -51,8 +51,8 @@ pub struct BenchArgs {
     /// `--device`.
     #[arg(long)]
     learn: bool,
-    /// Remote training on loopback: samples/s from workers to the trainer through a TLS relay,
-    /// and the latency of a weight broadcast, lidar and images.
+    /// Remote training on loopback: samples/s from workers to the trainer through `rtrl
+    /// serve`'s NATS server over TLS, and the latency of a weight broadcast, lidar and images.
     #[arg(long)]
     remote: bool,
     /// Updates timed by --learn.
@@ -68,7 +68,7 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
         args.real_time_loop || args.live || args.env || args.learn || args.remote,
         "say what to time: --loop (the real-time loop), --live (the loop on the rtrl sim \
          window), --env (the synthetic env), --learn (SAC updates), --remote (samples and \
-         weights through a relay)"
+         weights through NATS)"
     );
     anyhow::ensure!(
         args.hz.iter().all(|&hz| hz > 0.0 && hz <= 10_000.0) && args.steps >= 2,

@@ -80,7 +80,8 @@ enum Command {
     Keys(keys::KeysArgs),
     /// Time the real-time loop (--loop) and the synthetic env (--env).
     Bench(bench::BenchArgs),
-    /// The relay of remote training: workers and the trainer both connect to it (TLS, token).
+    /// The NATS server of remote training (nats-server with a config from `[remote]`): workers
+    /// and the trainer both connect to it (TLS, a token per role).
     Serve(remote::ServeArgs),
     /// Learn from the samples of remote workers and broadcast the policy to them.
     Trainer(TrainerArgs),

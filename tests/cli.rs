@@ -362,7 +362,7 @@ fn replay_with_a_path_earns_the_rewards_the_recorded_drive_earned() {
 #[test]
 fn an_empty_token_variable_is_refused_by_name() {
     let out = Command::new(env!("CARGO_BIN_EXE_rtrl"))
-        .args(["worker", "--insecure", "--relay", "127.0.0.1:1"])
+        .args(["worker", "--insecure", "--server", "127.0.0.1:1"])
         .env_remove("RTRL_CONFIG")
         .env("RTRL_TOKEN", "")
         .output()

@@ -33,7 +33,9 @@ fn take_turn() -> std::sync::MutexGuard<'static, ()> {
 fn setup(dir: &Path, train: &str) -> String {
     let replaced = |line: &str| {
         let key = line.split('=').next().unwrap().trim();
-        train.lines().any(|own| own.split('=').next().unwrap().trim() == key)
+        train
+            .lines()
+            .any(|own| own.split('=').next().unwrap().trim() == key)
     };
     let defaults = ["steps = 8000", "checkpoint_every = 2000"];
     let train_lines: Vec<&str> = defaults
