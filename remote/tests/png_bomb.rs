@@ -1,35 +1,15 @@
 //! A sample batch whose frame carries a colour profile that inflates to 64 MiB (a few
 //! kilobytes on the wire): the trainer's decoder allocates a frame's worth, not the profile.
-//! A test binary of its own: it counts every allocation of the process.
+//! A test binary of its own: it counts every allocation of the process (tests/common/mutation.rs).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+#[path = "../../tests/common/mutation.rs"]
+mod mutation;
 
 use env::{ImageShape, Observation};
+use mutation::peak_allocation;
 use policy::InputShape;
 use remote::samples::OwnedStep;
 use remote::{SampleDecoder, SampleEncoder};
-
-/// The system allocator, counting the bytes in use and their peak.
-struct Counting;
-
-static IN_USE: AtomicUsize = AtomicUsize::new(0);
-static PEAK: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let now = IN_USE.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
-        PEAK.fetch_max(now, Ordering::Relaxed);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        IN_USE.fetch_sub(layout.size(), Ordering::Relaxed);
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static COUNTING: Counting = Counting;
 
 /// An 8×8 grey PNG of `value`s with a colour profile of `profile` bytes (zeros: they
 /// compress to almost nothing).
@@ -79,10 +59,7 @@ fn a_frame_whose_colour_profile_inflates_to_64_mib_costs_a_frame_not_the_profile
         1,
     );
 
-    let before = IN_USE.load(Ordering::Relaxed);
-    PEAK.store(before, Ordering::Relaxed);
-    let runs = decoder.decode(&batch).unwrap();
-    let peak = PEAK.load(Ordering::Relaxed) - before;
+    let (runs, peak) = peak_allocation(|| decoder.decode(&batch).unwrap());
     assert_eq!(runs[0].first, observation(1), "the frame's pixels, as sent");
     assert!(
         peak < 4 << 20,

@@ -1,8 +1,13 @@
-//! A seeded mutation fuzzer for the tests of decoders that take network or file input
-//! (`remote/tests/fuzz_wire.rs`, `policy/tests/fuzz_policy_file.rs`): valid bytes flipped, cut,
-//! repeated and spliced; each case decoded under a counting allocator. Bounded in time (3 s a
+//! Hostile input for the tests of decoders that take network or file input
+//! (`remote/tests/fuzz_wire.rs`, `remote/tests/png_bomb.rs`, `policy/tests/fuzz_policy_file.rs`,
+//! `learn/tests/fuzz_checkpoint.rs`): a counting allocator ([`peak_allocation`]) and a seeded
+//! mutation fuzzer ([`fuzz`]): valid bytes flipped, cut, repeated and spliced, each case
+//! decoded under the counter. Bounded in time (3 s a
 //! decoder unless `RTRL_FUZZ_SECONDS` says otherwise) so it runs in every test run.
 //! A test binary that includes it counts every allocation of its process.
+
+// Each test binary that includes it uses part of it.
+#![allow(dead_code)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -74,6 +79,15 @@ fn mutate(bytes: &[u8], rng: &mut ChaCha8Rng) -> Vec<u8> {
     out
 }
 
+/// `run`'s result and the most bytes it had allocated at once beyond what was in use before.
+/// The counter is the process's: call it from one test at a time.
+pub fn peak_allocation<T>(run: impl FnOnce() -> T) -> (T, usize) {
+    let before = IN_USE.load(Ordering::Relaxed);
+    PEAK.store(before, Ordering::Relaxed);
+    let result = run();
+    (result, PEAK.load(Ordering::Relaxed) - before)
+}
+
 /// One fuzzing at a time: the allocation counter is the process's.
 static ALONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
@@ -88,10 +102,9 @@ pub fn fuzz(valid: &[u8], bound: usize, mut decode: impl FnMut(&[u8]) -> bool) -
     let (mut cases, mut decoded) = (0, 0);
     while Instant::now() < deadline {
         let input = mutate(valid, &mut rng);
-        let before = IN_USE.load(Ordering::Relaxed);
-        PEAK.store(before, Ordering::Relaxed);
-        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode(&input)));
-        let peak = PEAK.load(Ordering::Relaxed) - before;
+        let (outcome, peak) = peak_allocation(|| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode(&input)))
+        });
         match outcome {
             Ok(ok) => decoded += usize::from(ok),
             Err(panic) => {
