@@ -231,8 +231,78 @@ pub async fn connect(
     Ok(Connection { client, events })
 }
 
+/// A connection going away and coming back, as its users report it.
+pub enum Reachability {
+    Lost(String),
+    Back,
+}
+
+/// Connects like [`connect`], trying again with `config`'s backoff while the server cannot be
+/// reached; `changed` hears `Lost` once when a try fails and `Back` once it succeeds after that.
+pub async fn connect_retrying(
+    address: &str,
+    credentials: &Credentials,
+    config: &RemoteConfig,
+    name: &str,
+    changed: &mut impl FnMut(Reachability),
+) -> Result<Connection, RemoteError> {
+    let mut backoff = Backoff::new(config);
+    let mut lost = false;
+    loop {
+        match connect(address, credentials, config, name).await {
+            Ok(connection) => {
+                if lost {
+                    changed(Reachability::Back);
+                }
+                return Ok(connection);
+            }
+            Err(error) if error.is_transient() => {
+                if !lost {
+                    lost = true;
+                    changed(Reachability::Lost(error.to_string()));
+                }
+                tokio::time::sleep(backoff.failed()).await;
+            }
+            Err(error) => return Err(error),
+        }
+    }
+}
+
+/// Follows a connection's events until it closes: `changed` hears each loss and each return
+/// (after which `reconnected` is notified: what the server kept may need sending again). A
+/// refusal no reconnection cures ends it, returned.
+pub async fn follow_connection(
+    mut events: mpsc::UnboundedReceiver<Event>,
+    address: &str,
+    role: Role,
+    reconnected: &tokio::sync::Notify,
+    mut changed: impl FnMut(Reachability),
+) -> Option<RemoteError> {
+    let mut lost = false;
+    while let Some(event) = events.recv().await {
+        if let Some(error) = refusal(&event, address, role) {
+            return Some(error);
+        }
+        match event {
+            Event::Disconnected if !lost => {
+                lost = true;
+                changed(Reachability::Lost(format!(
+                    "the connection to {address} dropped"
+                )));
+            }
+            Event::Connected if lost => {
+                lost = false;
+                changed(Reachability::Back);
+                reconnected.notify_one();
+            }
+            event => tracing::debug!(%event, "connection event"),
+        }
+    }
+    None
+}
+
 /// What an event of the connection means: `Some(error)` for a refusal no reconnection cures.
-pub fn refusal(event: &Event, address: &str, role: Role) -> Option<RemoteError> {
+fn refusal(event: &Event, address: &str, role: Role) -> Option<RemoteError> {
     let refused = match event {
         Event::ServerError(async_nats::ServerError::AuthorizationViolation) => true,
         // A reconnection refused: the client reports the kind of its connect error.
@@ -371,6 +441,24 @@ pub async fn declare_streams(
     Ok(())
 }
 
+/// Publishes `payload` on `subject` with the protocol header (and `id`, which lets the stream
+/// store a message sent twice once) and waits until its stream has stored it.
+async fn store(
+    jetstream: &jetstream::Context,
+    subject: &'static str,
+    payload: Vec<u8>,
+    id: Option<&str>,
+) -> Result<(), PublishError> {
+    let mut message = PublishMessage::build()
+        .payload(payload.into())
+        .headers(protocol_headers());
+    if let Some(id) = id {
+        message = message.message_id(id);
+    }
+    jetstream.send_publish(subject, message).await?.await?;
+    Ok(())
+}
+
 /// Publishes a worker's batch on `rtrl.samples` and waits until the stream has stored it;
 /// `id` (unique to the batch) lets the stream store a batch sent twice once.
 pub async fn store_samples(
@@ -378,15 +466,7 @@ pub async fn store_samples(
     batch: &SampleBatch,
     id: &str,
 ) -> Result<(), PublishError> {
-    let message = PublishMessage::build()
-        .payload(batch.encode_to_vec().into())
-        .headers(protocol_headers())
-        .message_id(id);
-    jetstream
-        .send_publish(SAMPLES_SUBJECT, message)
-        .await?
-        .await?;
-    Ok(())
+    store(jetstream, SAMPLES_SUBJECT, batch.encode_to_vec(), Some(id)).await
 }
 
 /// Publishes the trainer's weights on `rtrl.weights` and waits until the stream keeps them.
@@ -394,14 +474,7 @@ pub async fn store_weights(
     jetstream: &jetstream::Context,
     weights: &Weights,
 ) -> Result<(), PublishError> {
-    let message = PublishMessage::build()
-        .payload(weights.encode_to_vec().into())
-        .headers(protocol_headers());
-    jetstream
-        .send_publish(WEIGHTS_SUBJECT, message)
-        .await?
-        .await?;
-    Ok(())
+    store(jetstream, WEIGHTS_SUBJECT, weights.encode_to_vec(), None).await
 }
 
 /// The trainer's durable consumer of the samples, reading on after `after` when that is set

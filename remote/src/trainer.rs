@@ -17,7 +17,7 @@ use tokio::sync::{Notify, mpsc, watch};
 use tokio_stream::StreamExt;
 
 use super::link::{InProcessTrainer, TrainerLink};
-use super::nats::{self, Backoff, Connection, Credentials, Role};
+use super::nats::{self, Backoff, Connection, Credentials, Reachability, Role};
 use super::proto::{SampleBatch, Weights};
 use super::samples::SampleDecoder;
 use super::{RemoteConfig, RemoteError, weights};
@@ -303,31 +303,29 @@ async fn nats_network(
     status: mpsc::UnboundedSender<Status>,
 ) {
     let config = &feed.settings.config;
-    let mut backoff = Backoff::new(config);
-    let mut down = false;
-    let Connection {
-        client,
-        events: mut connection_events,
-    } = loop {
-        match nats::connect(&feed.server, &feed.credentials, config, &feed.settings.name).await {
-            Ok(connection) => break connection,
-            Err(error) if error.is_transient() => {
-                if !down {
-                    down = true;
-                    let _ = status.send(Status::Disconnected(error.to_string()));
-                }
-                tokio::time::sleep(backoff.failed()).await;
-            }
-            Err(error) => {
-                let _ = status.send(Status::Fatal(error));
-                return;
-            }
+    let reporter = status.clone();
+    let changed = move |change: Reachability| {
+        let _ = reporter.send(match change {
+            Reachability::Lost(reason) => Status::Disconnected(reason),
+            Reachability::Back => Status::Connected,
+        });
+    };
+    let mut changed_while_connecting = changed.clone();
+    let connected = nats::connect_retrying(
+        &feed.server,
+        &feed.credentials,
+        config,
+        &feed.settings.name,
+        &mut changed_while_connecting,
+    )
+    .await;
+    let Connection { client, events } = match connected {
+        Ok(connection) => connection,
+        Err(error) => {
+            let _ = status.send(Status::Fatal(error));
+            return;
         }
     };
-    if down {
-        down = false;
-        let _ = status.send(Status::Connected);
-    }
     let jetstream = jetstream::new(client.clone());
     let reconnected = Arc::new(Notify::new());
     tokio::spawn(nats::answer_hellos(client));
@@ -344,24 +342,10 @@ async fn nats_network(
         reconnected.clone(),
         status.clone(),
     ));
-    while let Some(event) = connection_events.recv().await {
-        if let Some(error) = nats::refusal(&event, &feed.server, Role::Trainer) {
-            let _ = status.send(Status::Fatal(error));
-            return;
-        }
-        match event {
-            async_nats::Event::Disconnected if !down => {
-                down = true;
-                let reason = format!("the connection to {} dropped", feed.server);
-                let _ = status.send(Status::Disconnected(reason));
-            }
-            async_nats::Event::Connected if down => {
-                down = false;
-                let _ = status.send(Status::Connected);
-                reconnected.notify_one();
-            }
-            event => tracing::debug!(%event, "connection event"),
-        }
+    let refused =
+        nats::follow_connection(events, &feed.server, Role::Trainer, &reconnected, changed).await;
+    if let Some(error) = refused {
+        let _ = status.send(Status::Fatal(error));
     }
 }
 

@@ -18,7 +18,7 @@ use tokio::sync::{Notify, watch};
 use tokio_stream::StreamExt;
 
 use super::link::{InProcessWorker, WorkerLink};
-use super::nats::{self, Backoff, Connection, Credentials, Role};
+use super::nats::{self, Backoff, Connection, Credentials, Reachability, Role};
 use super::proto::{EpisodeSummary, SampleBatch, Weights};
 use super::samples::{OwnedStep, SampleDecoder, SampleEncoder};
 use super::{RemoteConfig, RemoteError, Swap, weights};
@@ -412,53 +412,37 @@ async fn nats_network(
     outbox: Arc<Outbox>,
     accept: Accept,
 ) {
-    let mut backoff = Backoff::new(&settings.config);
-    let mut down = false;
-    let Connection {
-        client,
-        events: mut connection_events,
-    } = loop {
-        match nats::connect(&server, &credentials, &settings.config, &settings.name).await {
-            Ok(connection) => break connection,
-            Err(error) if error.is_transient() => {
-                if !down {
-                    down = true;
-                    accept.send(NetEvent::Disconnected(error.to_string()));
-                }
-                tokio::time::sleep(backoff.failed()).await;
-            }
-            Err(error) => return accept.send(NetEvent::Fatal(error)),
-        }
+    let events = accept.events.clone();
+    let changed = move |change: Reachability| {
+        let _ = events.send(match change {
+            Reachability::Lost(reason) => NetEvent::Disconnected(reason),
+            Reachability::Back => NetEvent::Connected,
+        });
+    };
+    let mut changed_while_connecting = changed.clone();
+    let connected = nats::connect_retrying(
+        &server,
+        &credentials,
+        &settings.config,
+        &settings.name,
+        &mut changed_while_connecting,
+    )
+    .await;
+    let Connection { client, events } = match connected {
+        Ok(connection) => connection,
+        Err(error) => return accept.send(NetEvent::Fatal(error)),
     };
     if let Err(error) = nats::hello(&client, &settings.name).await {
         return accept.send(NetEvent::Fatal(error));
     }
-    if down {
-        down = false;
-        accept.send(NetEvent::Connected);
-    }
-    let events = accept.events.clone();
+    let fatal = accept.events.clone();
     let reconnected = Arc::new(Notify::new());
     tokio::spawn(upload(client.clone(), settings, outbox));
     tokio::spawn(follow_weights(client, reconnected.clone(), accept));
-    while let Some(event) = connection_events.recv().await {
-        if let Some(error) = nats::refusal(&event, &server, Role::Worker) {
-            let _ = events.send(NetEvent::Fatal(error));
-            return;
-        }
-        match event {
-            async_nats::Event::Disconnected if !down => {
-                down = true;
-                let reason = format!("the connection to {server} dropped");
-                let _ = events.send(NetEvent::Disconnected(reason));
-            }
-            async_nats::Event::Connected if down => {
-                down = false;
-                let _ = events.send(NetEvent::Connected);
-                reconnected.notify_one();
-            }
-            event => tracing::debug!(%event, "connection event"),
-        }
+    let refused =
+        nats::follow_connection(events, &server, Role::Worker, &reconnected, changed).await;
+    if let Some(error) = refused {
+        let _ = fatal.send(NetEvent::Fatal(error));
     }
 }
 
