@@ -23,6 +23,9 @@ pub enum FrameError {
     },
 }
 
+/// The largest side of a frame read from a file (an 8K window's).
+pub const MAX_FILE_SIDE: u32 = 8192;
+
 /// One picture of the game: tightly packed RGBA rows, top row first, and the instant it was
 /// captured (what observation age is measured from).
 #[derive(Clone, Debug)]
@@ -58,13 +61,30 @@ impl Frame {
         })
     }
 
-    /// Reads a PNG (or any colour type the PNG codec knows) as RGBA, stamped with now.
+    /// Reads a PNG (or any colour type the PNG codec knows) as RGBA, stamped with now: at most
+    /// [`MAX_FILE_SIDE`] pixels a side.
     pub fn load_png(path: &Path) -> Result<Self, FrameError> {
-        let image = image::open(path).map_err(|source| FrameError::Read {
+        Self::load_png_within(path, MAX_FILE_SIDE, MAX_FILE_SIDE)
+    }
+
+    /// Reads a PNG of at most `width × height` as RGBA, stamped with now. The size is checked
+    /// from the header before any pixel is read, and what the decoder may allocate on the way
+    /// (an inflated colour profile, other chunks) is bounded by such a frame, not by `image`'s
+    /// 512 MiB default.
+    pub fn load_png_within(path: &Path, width: u32, height: u32) -> Result<Self, FrameError> {
+        let unreadable = |source: image::ImageError| FrameError::Read {
             path: path.display().to_string(),
             source,
-        })?;
-        let rgba = image.into_rgba8();
+        };
+        let mut reader = image::ImageReader::open(path)
+            .and_then(|reader| reader.with_guessed_format())
+            .map_err(|e| unreadable(image::ImageError::IoError(e)))?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(width);
+        limits.max_image_height = Some(height);
+        limits.max_alloc = Some(4 * u64::from(width) * u64::from(height) + (64 << 10));
+        reader.limits(limits);
+        let rgba = reader.decode().map_err(unreadable)?.into_rgba8();
         let (width, height) = rgba.dimensions();
         Self::from_rgba(width, height, rgba.into_raw(), Instant::now())
     }

@@ -263,7 +263,8 @@ impl Sequence {
         }
         let records_path = dir.join(RECORDS_FILE);
         let file = File::open(&records_path).map_err(io_error(&records_path))?;
-        let mut records = Vec::with_capacity(meta.frames);
+        // As many as are listed: the count in `sequence.json` is checked against them after.
+        let mut records = Vec::new();
         for (number, line) in BufReader::new(file).lines().enumerate() {
             let line = line.map_err(io_error(&records_path))?;
             let record: FrameRecord = serde_json::from_str(&line)
@@ -317,7 +318,13 @@ impl Sequence {
     /// Loads frame `index`, checking its size against the sequence's.
     pub fn frame(&self, index: usize) -> Result<Frame, SequenceError> {
         let record = &self.records[index];
-        let frame = Frame::load_png(&self.dir.join(&record.file))?;
+        let file = self.dir.join(&record.file);
+        let (width, height) = (self.meta.width, self.meta.height);
+        let frame =
+            Frame::load_png_within(&file, width, height).map_err(|e| SequenceError::Corrupt {
+                path: file.display().to_string(),
+                problem: format!("frame {index} is not a readable {width}×{height} frame: {e}"),
+            })?;
         if (frame.width(), frame.height()) != (self.meta.width, self.meta.height) {
             return Err(SequenceError::SizeChanged {
                 index,

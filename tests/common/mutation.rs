@@ -79,17 +79,27 @@ fn mutate(bytes: &[u8], rng: &mut ChaCha8Rng) -> Vec<u8> {
     out
 }
 
+/// One measurement at a time: the allocation counter is the process's.
+static ALONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn alone() -> std::sync::MutexGuard<'static, ()> {
+    ALONE
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// `run`'s result and the most bytes it had allocated at once beyond what was in use before.
-/// The counter is the process's: call it from one test at a time.
 pub fn peak_allocation<T>(run: impl FnOnce() -> T) -> (T, usize) {
+    let _alone = alone();
+    measured(run)
+}
+
+fn measured<T>(run: impl FnOnce() -> T) -> (T, usize) {
     let before = IN_USE.load(Ordering::Relaxed);
     PEAK.store(before, Ordering::Relaxed);
     let result = run();
     (result, PEAK.load(Ordering::Relaxed) - before)
 }
-
-/// One fuzzing at a time: the allocation counter is the process's.
-static ALONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Runs `decode` on mutations of `valid` for the test's time: no panic, and at most `bound`
 /// bytes allocated beyond the input at any moment. The cases tried and how many decoded.
@@ -102,9 +112,8 @@ pub fn fuzz(valid: &[u8], bound: usize, mut decode: impl FnMut(&[u8]) -> bool) -
     let (mut cases, mut decoded) = (0, 0);
     while Instant::now() < deadline {
         let input = mutate(valid, &mut rng);
-        let (outcome, peak) = peak_allocation(|| {
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode(&input)))
-        });
+        let (outcome, peak) =
+            measured(|| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode(&input))));
         match outcome {
             Ok(ok) => decoded += usize::from(ok),
             Err(panic) => {
