@@ -582,9 +582,10 @@ fn idle_connections_and_hostile_clients_leave_a_trainer_and_a_worker_working() {
     let idle = std::thread::spawn(move || {
         let mut held = Vec::new();
         for _ in 0..2000 {
+            // Out of file descriptors (a low limit) ends the flood, not the test.
             match std::net::TcpStream::connect(("127.0.0.1", port)) {
                 Ok(stream) => held.push(stream),
-                Err(_) => std::thread::sleep(Duration::from_millis(5)),
+                Err(_) => break,
             }
         }
         opened.send(held.len()).unwrap();
