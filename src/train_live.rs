@@ -120,3 +120,19 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_trainer_thread_that_panics_still_stops_the_worker() {
+        static STOP: AtomicBool = AtomicBool::new(false);
+        let trainer = std::thread::spawn(|| {
+            let _stop_the_worker = RaiseOnDrop(&STOP);
+            panic!("a bug in the trainer");
+        });
+        assert!(trainer.join().is_err(), "the thread panicked");
+        assert!(STOP.load(Ordering::Relaxed), "the worker was told to stop");
+    }
+}
