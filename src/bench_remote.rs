@@ -223,8 +223,9 @@ fn encoded_drive(
     Ok((batches, encoding.as_secs_f64() * 1e6 / steps as f64, shape))
 }
 
-/// Publishes `batches` from [`WORKERS`] worker connections at once, each waiting for the
-/// stream's acknowledgement as a worker does, while the trainer's consumer reads and decodes
+/// Publishes `batches` from [`WORKERS`] worker connections at once, each with
+/// [`nats::BATCHES_IN_FLIGHT`] on their way before it waits for their acknowledgements, as a
+/// worker does, while the trainer's consumer reads and decodes
 /// them: steps per second end to end, decoding µs per step.
 async fn stream_samples(
     server: &Server,
@@ -249,8 +250,21 @@ async fn stream_samples(
         let pusher = jetstream::new(server.connect(Role::Worker, remote).await?.client);
         let batches = batches.clone();
         pushers.push(tokio::spawn(async move {
-            for (i, batch) in batches.iter().enumerate().skip(worker).step_by(WORKERS) {
-                nats::store_samples(&pusher, batch, &format!("bench-{round:x}-{i}")).await?;
+            // This worker's share, sent as a worker sends its outbox.
+            let share: Vec<SampleBatch> = batches
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| i % WORKERS == worker)
+                .map(|(i, batch)| SampleBatch {
+                    sequence: i as u64,
+                    ..batch.clone()
+                })
+                .collect();
+            let id = |batch: &SampleBatch| format!("bench-{round:x}-{}", batch.sequence);
+            for in_flight in share.chunks(nats::BATCHES_IN_FLIGHT) {
+                if let (_, Some(error)) = nats::store_batches(&pusher, in_flight, id).await {
+                    anyhow::bail!("publishing samples: {error}");
+                }
             }
             anyhow::Ok(())
         }));

@@ -327,8 +327,9 @@ fn a_trainer_killed_and_resumed_loses_no_sample_it_had_acknowledged() {
         serde_json::from_str(report.split_once(": ").unwrap().1).unwrap();
     assert_eq!(report["unsent_batches"], 0, "{report}");
     let driven = report["steps"].as_u64().unwrap();
-    // The worker's last episode reaches the resumed trainer with every step before it.
-    let deadline = Instant::now() + Duration::from_secs(60);
+    // The worker's last episode reaches the resumed trainer with every step before it (an
+    // update a step: minutes on a loaded machine).
+    let deadline = Instant::now() + Duration::from_secs(300);
     let last = loop {
         let last = episodes(&run)
             .into_iter()

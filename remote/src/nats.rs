@@ -441,32 +441,54 @@ pub async fn declare_streams(
     Ok(())
 }
 
-/// Publishes `payload` on `subject` with the protocol header (and `id`, which lets the stream
-/// store a message sent twice once) and waits until its stream has stored it.
-async fn store(
+/// Sample batches a worker has on their way at once: it publishes them back to back and then
+/// waits for their acknowledgements, so the round trip is paid once per this many.
+pub const BATCHES_IN_FLIGHT: usize = 8;
+
+/// Publishes `batches` on `rtrl.samples` in order, all on their way at once, and waits for
+/// each one's acknowledgement: how many of them (from the first) the stream stored, and the
+/// failure that stopped the rest, if any. `id` names each batch for the stream's duplicate
+/// check, so a batch sent again is stored once.
+pub async fn store_batches(
     jetstream: &jetstream::Context,
-    subject: &'static str,
-    payload: Vec<u8>,
-    id: Option<&str>,
-) -> Result<(), PublishError> {
-    let mut message = PublishMessage::build()
-        .payload(payload.into())
-        .headers(protocol_headers());
-    if let Some(id) = id {
-        message = message.message_id(id);
+    batches: &[SampleBatch],
+    id: impl Fn(&SampleBatch) -> String,
+) -> (usize, Option<PublishError>) {
+    let mut acknowledgements = Vec::with_capacity(batches.len());
+    let mut failure = None;
+    for batch in batches {
+        let message = PublishMessage::build()
+            .payload(batch.encode_to_vec().into())
+            .headers(protocol_headers())
+            .message_id(id(batch));
+        match jetstream.send_publish(SAMPLES_SUBJECT, message).await {
+            Ok(acknowledgement) => acknowledgements.push(acknowledgement),
+            Err(error) => {
+                failure = Some(error);
+                break;
+            }
+        }
     }
-    jetstream.send_publish(subject, message).await?.await?;
-    Ok(())
+    let mut stored = 0;
+    for acknowledgement in acknowledgements {
+        if let Err(error) = acknowledgement.await {
+            return (stored, Some(error));
+        }
+        stored += 1;
+    }
+    (stored, failure)
 }
 
-/// Publishes a worker's batch on `rtrl.samples` and waits until the stream has stored it;
-/// `id` (unique to the batch) lets the stream store a batch sent twice once.
+/// Publishes a worker's batch on `rtrl.samples` and waits until the stream has stored it.
 pub async fn store_samples(
     jetstream: &jetstream::Context,
     batch: &SampleBatch,
     id: &str,
 ) -> Result<(), PublishError> {
-    store(jetstream, SAMPLES_SUBJECT, batch.encode_to_vec(), Some(id)).await
+    match store_batches(jetstream, std::slice::from_ref(batch), |_| id.to_owned()).await {
+        (_, Some(error)) => Err(error),
+        (_, None) => Ok(()),
+    }
 }
 
 /// Publishes the trainer's weights on `rtrl.weights` and waits until the stream keeps them.
@@ -474,7 +496,14 @@ pub async fn store_weights(
     jetstream: &jetstream::Context,
     weights: &Weights,
 ) -> Result<(), PublishError> {
-    store(jetstream, WEIGHTS_SUBJECT, weights.encode_to_vec(), None).await
+    let message = PublishMessage::build()
+        .payload(weights.encode_to_vec().into())
+        .headers(protocol_headers());
+    jetstream
+        .send_publish(WEIGHTS_SUBJECT, message)
+        .await?
+        .await?;
+    Ok(())
 }
 
 /// The trainer's durable consumer of the samples, reading on after `after` when that is set

@@ -105,12 +105,20 @@ impl Outbox {
         dropped
     }
 
-    /// A copy of the oldest batch, waiting for one.
-    async fn oldest(&self) -> SampleBatch {
+    /// Copies of the oldest `n` batches (fewer if fewer wait), waiting for one.
+    async fn oldest(&self, n: usize) -> Vec<SampleBatch> {
         loop {
             let arrived = self.arrived.notified();
-            if let Some((batch, _)) = self.batches.lock().expect("outbox lock").front() {
-                return batch.clone();
+            let oldest: Vec<SampleBatch> = {
+                let batches = self.batches.lock().expect("outbox lock");
+                batches
+                    .iter()
+                    .take(n)
+                    .map(|(batch, _)| batch.clone())
+                    .collect()
+            };
+            if !oldest.is_empty() {
+                return oldest;
             }
             arrived.await;
         }
@@ -446,28 +454,32 @@ async fn nats_network(
     }
 }
 
-/// Publishes the outbox's batches in order; a batch leaves the outbox only once the samples'
-/// stream has it (a retried batch is stored once: its message id is unique to this process).
+/// Publishes the outbox's batches in order, [`nats::BATCHES_IN_FLIGHT`] at a time; a batch
+/// leaves the outbox only once the samples' stream has it (a retried batch is stored once: its
+/// message id is unique to this process).
 async fn upload(client: async_nats::Client, settings: WorkerSettings, outbox: Arc<Outbox>) {
     let jetstream = jetstream::new(client);
     let mut backoff = Backoff::new(&settings.config);
     let process: u64 = rand::random();
+    let id = |batch: &SampleBatch| format!("{}-{process:x}-{}", settings.name, batch.sequence);
     let mut warned = false;
     loop {
-        let batch = outbox.oldest().await;
-        let sequence = batch.sequence;
-        let id = format!("{}-{process:x}-{sequence}", settings.name);
-        match nats::store_samples(&jetstream, &batch, &id).await {
-            Ok(_) => {
-                outbox.delivered(sequence);
+        let batches = outbox.oldest(nats::BATCHES_IN_FLIGHT).await;
+        let (stored, failure) = nats::store_batches(&jetstream, &batches, id).await;
+        for batch in &batches[..stored] {
+            outbox.delivered(batch.sequence);
+        }
+        match failure {
+            None => {
                 backoff.succeeded();
                 warned = false;
             }
-            Err(error) if error.kind() == PublishErrorKind::MaxPayloadExceeded => {
+            Some(error) if error.kind() == PublishErrorKind::MaxPayloadExceeded => {
+                let sequence = batches[stored].sequence;
                 tracing::warn!(sequence, %error, "a batch larger than the server takes: dropped");
                 outbox.delivered(sequence);
             }
-            Err(error) => {
+            Some(error) => {
                 if !warned {
                     warned = true;
                     let hint = if error.kind() == PublishErrorKind::StreamNotFound {
@@ -525,12 +537,13 @@ async fn follow_weights(client: async_nats::Client, reconnected: Arc<Notify>, mu
 /// An in-process link's upload: the outbox's batches into the trainer's channel, in order.
 async fn in_process_upload(outbox: Arc<Outbox>, samples: tokio::sync::mpsc::Sender<SampleBatch>) {
     loop {
-        let batch = outbox.oldest().await;
-        let sequence = batch.sequence;
-        if samples.send(batch).await.is_err() {
-            return;
+        for batch in outbox.oldest(1).await {
+            let sequence = batch.sequence;
+            if samples.send(batch).await.is_err() {
+                return;
+            }
+            outbox.delivered(sequence);
         }
-        outbox.delivered(sequence);
     }
 }
 
