@@ -286,7 +286,7 @@ mod tests {
                 "hold_ms = 0 must lie in 1 … 5000",
             ),
             ("[remote]\nbatch_seconds = 1e300", "batch_seconds = 1e300"),
-            ("[remote]\nbackoff_max = inf", "backoff_max = inf must lie"),
+            ("[remote]\nbackoff_max = inf", "backoff_max = inf,"),
         ] {
             let err = Config::parse(toml).expect_err(toml);
             assert!(format!("{err:#}").contains(reason), "{toml}: {err:#}");
