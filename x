@@ -10,6 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 
 TORCH_VERSION=2.13.0
+TENSORBOARD_VERSION=2.22.0
 CACHE_DIR=${RTRL_CACHE_DIR:-$HOME/.cache/rtrl}
 VENV=$CACHE_DIR/venv-torch-$TORCH_VERSION
 # What xcap (window capture), enigo/x11rb (keys), minifb (the sim window) and
@@ -54,8 +55,16 @@ setup_torch() {
   rm -rf "$VENV"
   mkdir -p "$CACHE_DIR"
   python3 -m venv "$VENV.partial"
-  "$VENV.partial/bin/pip" install -q --disable-pip-version-check "torch==$TORCH_VERSION"
+  "$VENV.partial/bin/python" -m pip install -q --disable-pip-version-check "torch==$TORCH_VERSION"
   mv "$VENV.partial" "$VENV"
+}
+
+# The `tensorboard` package in the same venv: the tests read runs' event files back with it,
+# and `./x tensorboard` serves a dashboard of runs/.
+setup_tensorboard() {
+  "$VENV/bin/python" -c 'import tensorboard' 2>/dev/null && return
+  say "installing tensorboard==$TENSORBOARD_VERSION into $VENV (once; about 30 s)"
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check "tensorboard==$TENSORBOARD_VERSION"
 }
 
 setup_cargo_config() {
@@ -70,6 +79,8 @@ setup_cargo_config() {
 [env]
 LIBTORCH = "$torch"
 LIBTORCH_CXX11_ABI = "$abi"
+# The venv's Python (with tensorboard): the tests that read event files back run it.
+RTRL_PYTHON = "$VENV/bin/python"
 TOML
 )
   [ -f .cargo/config.toml ] && [ "$(cat .cargo/config.toml)" = "$wanted" ] && return
@@ -88,6 +99,7 @@ setup() {
   setup_apt
   setup_windows_target
   setup_torch
+  setup_tensorboard
   setup_cargo_config
 }
 

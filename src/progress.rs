@@ -1,13 +1,14 @@
-//! The progress bar of a training run and the lines it prints: the latest return, the best
-//! evaluation lap, updates per second, and the moments worth a line (first finish,
-//! evaluations, a new best policy).
+//! The progress bar of a training run and the lines it prints: when it will be done, the
+//! latest return and evaluation, the best evaluation lap, updates per second, and the moments
+//! worth a line (first finish, evaluations, a new best policy).
 
 use indicatif::{ProgressBar, ProgressStyle};
-use learn::{RunLog, TrainEvent};
+use learn::{EvaluationSummary, RunLog, TrainEvent};
 
 pub struct Progress {
     bar: ProgressBar,
     last_return: f64,
+    last_evaluation: Option<EvaluationSummary>,
     updates_per_second: f64,
     /// The newest weights broadcast (remote trainer).
     weights_version: Option<u64>,
@@ -19,13 +20,16 @@ impl Progress {
     /// The bar of a run of `steps` env steps whose reports `log` writes.
     pub fn new(steps: u64, log: &RunLog) -> Self {
         let bar = ProgressBar::new(steps).with_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")
-                .expect("a valid template")
-                .progress_chars("=> "),
+            ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} steps, {eta} left  {msg}",
+            )
+            .expect("a valid template")
+            .progress_chars("=> "),
         );
         Self {
             bar,
             last_return: 0.0,
+            last_evaluation: None,
             updates_per_second: 0.0,
             weights_version: None,
             // A resumed run has shown its first finish already.
@@ -84,6 +88,7 @@ impl Progress {
                         r.env_steps, r.episode_return
                     ));
                 }
+                self.last_evaluation = Some(EvaluationSummary::of(evaluations));
             }
             TrainEvent::Updates(stats) => self.updates_per_second = stats.updates_per_second,
             TrainEvent::Checkpoint(_) => {}
@@ -105,8 +110,19 @@ impl Progress {
         let weights = self
             .weights_version
             .map_or(String::new(), |v| format!("  weights v{v}"));
+        let evaluation = match self.last_evaluation {
+            None => "-".into(),
+            Some(e) => match e.mean_finished_lap {
+                Some(lap) => format!(
+                    "{:.1}, {:.0} % finished in {lap:.2} s",
+                    e.mean_return,
+                    100.0 * e.finished_fraction
+                ),
+                None => format!("{:.1}, no finish", e.mean_return),
+            },
+        };
         self.bar.set_message(format!(
-            "return {:.1}  best eval lap {}  {:.0} updates/s{weights}",
+            "return {:.1}  eval {evaluation}  best eval lap {}  {:.0} updates/s{weights}",
             self.last_return,
             self.best_lap
                 .map_or("-".into(), |lap| format!("{lap:.2} s")),

@@ -7,7 +7,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{rtrl, rtrl_on_cpu, text};
+use common::{rtrl, rtrl_on_cpu, tensorboard_scalars, text};
 
 fn lines(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
@@ -95,6 +95,36 @@ fn train_writes_a_run_that_resumes_runs_and_plots() {
             .iter()
             .any(|e| e["env_steps"].as_u64().unwrap() >= 2500)
     );
+
+    // TensorBoard reads both sessions' event files: every training episode's return, each
+    // update report's losses, the evaluations, at their env steps.
+    let scalars = tensorboard_scalars(&run);
+    let trained_after = after.iter().filter(|e| e["evaluation"] == false).count();
+    let returns = scalars["train/return"].as_array().unwrap();
+    assert_eq!(returns.len(), trained_after, "{scalars}");
+    let first = &after[0];
+    assert_eq!(returns[0][0], first["env_steps"]);
+    let first_return = first["episode_return"].as_f64().unwrap();
+    assert!(
+        (returns[0][1].as_f64().unwrap() - first_return).abs() < 1e-3 * first_return.abs().max(1.0)
+    );
+    let critic_losses = scalars["loss/critic"].as_array().unwrap();
+    assert_eq!(critic_losses.len(), lines(&run.join("updates.jsonl")).len());
+    for tag in [
+        "loss/actor",
+        "policy/alpha",
+        "policy/entropy",
+        "speed/updates_per_second",
+        "speed/env_steps_per_second",
+        "eval/return",
+        "eval/finished_fraction",
+        "train/finished_laps",
+    ] {
+        assert!(
+            !scalars[tag].as_array().unwrap().is_empty(),
+            "{tag}: {scalars}"
+        );
+    }
 
     // The policy drives on its own, with the observation settings it was trained with.
     let driven = rtrl(&[

@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::observation::ActionBuffer;
 use super::{
-    ActionSpace, Delays, Env, EnvError, Info, Observation, ObservationSpace, Step, check_action,
+    ActionSpace, Delays, Env, EnvError, Info, LoopReport, Observation, ObservationSpace, Step,
+    check_action,
 };
 
 /// Probabilities of 1, 2, …, 6 steps of delay of a real WiFi link at 20 ms steps
@@ -248,6 +249,10 @@ impl<E: Env> DelayedEnv<E> {
 impl<E: Env> Env for DelayedEnv<E> {
     fn pause(&mut self) -> Result<(), EnvError> {
         self.env.pause()
+    }
+
+    fn loop_report(&self) -> Option<LoopReport> {
+        self.env.loop_report()
     }
 
     fn observation_space(&self) -> ObservationSpace {

@@ -242,6 +242,10 @@ pub trait Env {
     fn pause(&mut self) -> Result<(), EnvError> {
         Ok(())
     }
+    /// A real-time loop's timing so far (live games); a turn-based env keeps none.
+    fn loop_report(&self) -> Option<LoopReport> {
+        None
+    }
 }
 
 /// An env chosen at run time (`rtrl train --env … --delayed`).
@@ -260,6 +264,9 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn pause(&mut self) -> Result<(), EnvError> {
         (**self).pause()
+    }
+    fn loop_report(&self) -> Option<LoopReport> {
+        (**self).loop_report()
     }
 }
 

@@ -3,7 +3,7 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use env::{Env, EnvError, Observation};
+use env::{Env, EnvError, LoopReport, Observation};
 use serde::{Deserialize, Serialize};
 
 /// How one episode went.
@@ -25,6 +25,32 @@ pub struct EpisodeReport {
     /// The remote worker that drove it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub worker: Option<String>,
+    /// A live game's loop when the episode ended.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub live_loop: Option<LoopFigures>,
+}
+
+/// How a live loop kept time over the run so far (the mean period and timeouts) and its last
+/// 10,000 steps (the percentiles): what a dashboard follows of [`LoopReport`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LoopFigures {
+    pub mean_period_ms: f64,
+    pub jitter_p99_ms: f64,
+    pub observation_age_p50_ms: f64,
+    pub observation_age_p99_ms: f64,
+    pub timeouts: u64,
+}
+
+impl From<&LoopReport> for LoopFigures {
+    fn from(report: &LoopReport) -> Self {
+        Self {
+            mean_period_ms: report.mean_period_ms,
+            jitter_p99_ms: report.jitter_p99_ms,
+            observation_age_p50_ms: report.observation_age_p50_ms,
+            observation_age_p99_ms: report.observation_age_p99_ms,
+            timeouts: report.timeouts,
+        }
+    }
 }
 
 /// An episode driven by a fixed policy, with the positions it went through (racing envs).
@@ -79,17 +105,17 @@ pub fn evaluate_until<E: Env>(
     }
 }
 
-/// How good an evaluation was: its mean return, then (racing) its mean lap time when every
-/// lap finished.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Score {
+/// An evaluation summed up for a person or a dashboard: the mean return, the share of
+/// finished laps and their mean time.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EvaluationSummary {
     pub mean_return: f64,
-    pub mean_lap_time: Option<f64>,
-    pub env_steps: u64,
+    pub finished_fraction: f64,
+    pub mean_finished_lap: Option<f64>,
 }
 
-impl Score {
-    pub fn of(evaluations: &[Evaluation], env_steps: u64) -> Self {
+impl EvaluationSummary {
+    pub fn of(evaluations: &[Evaluation]) -> Self {
         let n = evaluations.len().max(1) as f64;
         let laps: Vec<f64> = evaluations
             .iter()
@@ -101,8 +127,30 @@ impl Score {
                 .map(|e| e.report.episode_return)
                 .sum::<f64>()
                 / n,
-            mean_lap_time: (!laps.is_empty() && laps.len() == evaluations.len())
+            finished_fraction: laps.len() as f64 / n,
+            mean_finished_lap: (!laps.is_empty())
                 .then(|| laps.iter().sum::<f64>() / laps.len() as f64),
+        }
+    }
+}
+
+/// How good an evaluation was: its mean return, then (racing) its mean lap time when every
+/// lap finished.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Score {
+    pub mean_return: f64,
+    pub mean_lap_time: Option<f64>,
+    pub env_steps: u64,
+}
+
+impl Score {
+    pub fn of(evaluations: &[Evaluation], env_steps: u64) -> Self {
+        let summary = EvaluationSummary::of(evaluations);
+        Self {
+            mean_return: summary.mean_return,
+            mean_lap_time: summary
+                .mean_finished_lap
+                .filter(|_| summary.finished_fraction == 1.0),
             env_steps,
         }
     }

@@ -15,9 +15,12 @@ pub mod config;
 pub mod device;
 pub mod episode;
 pub mod run_folder;
+pub mod tensorboard;
 
 pub use config::{Algorithm, ConfigError, LearnerConfig, TrainConfig};
-pub use episode::{EpisodeReport, Evaluation, Score, evaluate, evaluate_until};
+pub use episode::{
+    EpisodeReport, Evaluation, EvaluationSummary, LoopFigures, Score, evaluate, evaluate_until,
+};
 pub use run_folder::{LapSummary, RunFolderError, RunLog, TrainEvent, UpdateStats};
 
 #[cfg(feature = "torch")]

@@ -11,6 +11,7 @@
 //!   best_lap.json         BestLap: the fastest evaluation lap and the car's line
 //!   summary.json          LapSummary: the final evaluation of the saved policy
 //!   live.json             live runs: the loop's timing and what the worker drove
+//!   events.out.tfevents.* TensorBoard scalars (one file per session): tensorboard --logdir runs
 //!   policy.safetensors    the best evaluation's actor (metadata: rtrl.policy, rtrl.config)
 //!   checkpoint/           the latest actor, learner (rtrl.learner) and replay memory, each
 //!                         with rtrl.counters: one set, written whole into checkpoint.next/
@@ -32,7 +33,8 @@ use serde::{Deserialize, Serialize};
 use tracks::{Autopilot, CarParams, World};
 
 use crate::config::Algorithm;
-use crate::episode::{EpisodeReport, Evaluation, Score};
+use crate::episode::{EpisodeReport, Evaluation, EvaluationSummary, Score};
+use crate::tensorboard::EventFile;
 
 pub use policy::POLICY_KEY;
 
@@ -356,13 +358,16 @@ fn append(path: &Path) -> Result<BufWriter<File>, RunFolderError> {
     Ok(BufWriter::new(file))
 }
 
-/// The writer of a run's reports: `episodes.jsonl`, `updates.jsonl` and `best_lap.json`,
-/// appended to when a run is resumed.
+/// The writer of a run's reports: `episodes.jsonl`, `updates.jsonl`, `best_lap.json` and the
+/// TensorBoard scalars, appended to when a run is resumed.
 pub struct RunLog {
     dir: PathBuf,
     episodes: BufWriter<File>,
     updates: BufWriter<File>,
+    events: EventFile,
     first_finish_seconds: Option<f64>,
+    /// Finished training episodes (of every session).
+    finished_laps: u64,
     best_lap: Option<f64>,
 }
 
@@ -370,17 +375,20 @@ impl RunLog {
     pub fn open(dir: &Path) -> Result<Self, RunFolderError> {
         fs::create_dir_all(dir).map_err(io_error(dir))?;
         let best_lap = read_best_lap(dir).ok().flatten().map(|lap| lap.lap_time);
-        // A resumed run keeps its first finish.
-        let first_finish_seconds = read_jsonl::<EpisodeReport>(&dir.join(EPISODES_FILE))
+        // A resumed run keeps its first finish and its count of laps.
+        let finished: Vec<f64> = read_jsonl::<EpisodeReport>(&dir.join(EPISODES_FILE))
             .unwrap_or_default()
             .into_iter()
-            .find(|report| report.finished && !report.evaluation)
-            .map(|report| report.wall_seconds);
+            .filter(|report| report.finished && !report.evaluation)
+            .map(|report| report.wall_seconds)
+            .collect();
         Ok(Self {
             episodes: append(&dir.join(EPISODES_FILE))?,
             updates: append(&dir.join(UPDATES_FILE))?,
+            events: EventFile::create(dir).map_err(io_error(dir))?,
             dir: dir.into(),
-            first_finish_seconds,
+            first_finish_seconds: finished.first().copied(),
+            finished_laps: finished.len() as u64,
             best_lap,
         })
     }
@@ -401,8 +409,9 @@ impl RunLog {
         match event {
             TrainEvent::Episode(report) => {
                 self.write_line(&episodes_path, report, true)?;
-                if report.finished && self.first_finish_seconds.is_none() {
-                    self.first_finish_seconds = Some(report.wall_seconds);
+                if report.finished {
+                    self.finished_laps += 1;
+                    self.first_finish_seconds.get_or_insert(report.wall_seconds);
                 }
             }
             TrainEvent::Evaluation(evaluations) => {
@@ -418,7 +427,57 @@ impl RunLog {
             }
             TrainEvent::BestPolicy(_) => {}
         }
-        Ok(())
+        self.write_scalars(event)
+            .map_err(io_error(self.events.path()))
+    }
+
+    /// The event's TensorBoard scalars, at its env step; flushed with every episode and
+    /// evaluation, so a dashboard is at most an episode behind.
+    fn write_scalars(&mut self, event: &TrainEvent<'_>) -> std::io::Result<()> {
+        let events = &mut self.events;
+        match event {
+            TrainEvent::Episode(report) => {
+                events.scalar("train/return", report.episode_return);
+                events.scalar("train/episode_steps", report.length as f64);
+                events.scalar("train/finished_laps", self.finished_laps as f64);
+                if let Some(lap) = report.lap_time.filter(|_| report.finished) {
+                    events.scalar("train/lap_time", lap);
+                }
+                if let Some(live) = &report.live_loop {
+                    events.scalar("loop/mean_period_ms", live.mean_period_ms);
+                    events.scalar("loop/start_jitter_p99_ms", live.jitter_p99_ms);
+                    events.scalar("loop/observation_age_p50_ms", live.observation_age_p50_ms);
+                    events.scalar("loop/observation_age_p99_ms", live.observation_age_p99_ms);
+                    events.scalar("loop/timeouts", live.timeouts as f64);
+                }
+                events.end_step(report.env_steps)?;
+                events.flush()
+            }
+            TrainEvent::Evaluation(evaluations) => {
+                let Some(first) = evaluations.first() else {
+                    return Ok(());
+                };
+                let summary = EvaluationSummary::of(evaluations);
+                events.scalar("eval/return", summary.mean_return);
+                events.scalar("eval/finished_fraction", summary.finished_fraction);
+                if let Some(lap) = summary.mean_finished_lap {
+                    events.scalar("eval/lap_time", lap);
+                }
+                events.end_step(first.report.env_steps)?;
+                events.flush()
+            }
+            TrainEvent::Updates(stats) => {
+                events.scalar("loss/critic", stats.critic_loss);
+                events.scalar("loss/actor", stats.actor_loss);
+                events.scalar("policy/alpha", stats.alpha);
+                events.scalar("policy/entropy", stats.entropy);
+                events.scalar("speed/updates_per_second", stats.updates_per_second);
+                events.scalar("speed/env_steps_per_second", stats.env_steps_per_second);
+                events.end_step(stats.env_steps)
+            }
+            TrainEvent::Checkpoint(_) => events.flush(),
+            TrainEvent::BestPolicy(_) => Ok(()),
+        }
     }
 
     /// One JSON line into `episodes.jsonl` (`episodes`) or `updates.jsonl`; episodes are

@@ -319,11 +319,25 @@ impl SampleDecoder {
         let plausible = |e: &proto::EpisodeSummary| {
             e.episode_return.abs() <= MAX_REWARD * f64::from(e.length.max(1))
                 && e.lap_time.is_none_or(|t| (0.0..1e6).contains(&t))
+                && e.live_loop.as_ref().is_none_or(|l| {
+                    [
+                        l.mean_period_ms,
+                        l.jitter_p99_ms,
+                        l.observation_age_p50_ms,
+                        l.observation_age_p99_ms,
+                    ]
+                    .iter()
+                    .all(|ms| (0.0..1e9).contains(ms))
+                })
         };
         if let Some(episode) = batch.episodes.iter().find(|e| !plausible(e)) {
             return Err(format!(
-                "episode {}: return {} over {} steps, lap time {:?}",
-                episode.episode, episode.episode_return, episode.length, episode.lap_time
+                "episode {}: return {} over {} steps, lap time {:?}, loop {:?}",
+                episode.episode,
+                episode.episode_return,
+                episode.length,
+                episode.lap_time,
+                episode.live_loop
             ));
         }
         Ok(())

@@ -22,7 +22,7 @@ use super::proto::{SampleBatch, Weights};
 use super::samples::SampleDecoder;
 use super::{RemoteConfig, RemoteError, weights};
 use learn::run_folder::POLICY_FILE;
-use learn::{EpisodeReport, Learning, TrainEvent, UpdateReports};
+use learn::{EpisodeReport, Learning, LoopFigures, TrainEvent, UpdateReports};
 use policy::InputShape;
 
 /// What the trainer tells its caller besides [`TrainEvent`]s.
@@ -245,6 +245,13 @@ impl RemoteTrainer {
                 evaluation: false,
                 wall_seconds: counters.wall_seconds,
                 worker: Some(batch.worker.clone()),
+                live_loop: episode.live_loop.map(|l| LoopFigures {
+                    mean_period_ms: l.mean_period_ms,
+                    jitter_p99_ms: l.jitter_p99_ms,
+                    observation_age_p50_ms: l.observation_age_p50_ms,
+                    observation_age_p99_ms: l.observation_age_p99_ms,
+                    timeouts: l.timeouts,
+                }),
             };
             on_event(TrainerEvent::Train(TrainEvent::Episode(&report)));
         }

@@ -364,3 +364,26 @@ pub fn start_server(config: &str, port: u16, extra: &[&str]) -> Spawned {
     }
     server
 }
+
+/// A run folder's TensorBoard scalars as the `tensorboard` package reads them: each tag's
+/// `[step, value]` pairs. Python is the venv's that `./x setup` wrote into
+/// `.cargo/config.toml` as `RTRL_PYTHON`.
+pub fn tensorboard_scalars(run: &std::path::Path) -> serde_json::Value {
+    const READ: &str = "
+import json, sys
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+events = EventAccumulator(sys.argv[1], size_guidance={'scalars': 0})
+events.Reload()
+print(json.dumps({tag: [[s.step, s.value] for s in events.Scalars(tag)]
+                  for tag in events.Tags()['scalars']}))
+";
+    let python = std::env::var("RTRL_PYTHON")
+        .expect("RTRL_PYTHON: the venv's Python with tensorboard (./x setup writes it)");
+    let out = Command::new(&python)
+        .args(["-c", READ])
+        .arg(run)
+        .output()
+        .unwrap_or_else(|e| panic!("running {python}: {e}"));
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("the scalars as JSON")
+}

@@ -272,6 +272,10 @@ impl<I: RealTimeInterface> Env for RealTimeEnv<I> {
         self.interface.wait()
     }
 
+    fn loop_report(&self) -> Option<LoopReport> {
+        Some(self.benchmarks.report())
+    }
+
     fn observation_space(&self) -> ObservationSpace {
         self.actions.extend_space(self.observation_space.clone())
     }
