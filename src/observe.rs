@@ -16,6 +16,7 @@ use env::observation::ObservationBuilder;
 use env::{Observation, ObservationSpace, Pipeline};
 use reward::{ProgressReward, ReferencePath, RewardBreakdown, Telemetry, TelemetryClient};
 use serde_json::json;
+use tracks::drawing::draw_text;
 
 use crate::config::Config;
 
@@ -45,6 +46,10 @@ pub struct CheckArgs {
     /// With --live: the telemetry feed the speed comes from.
     #[arg(long, default_value = "127.0.0.1:9000")]
     telemetry: String,
+    /// With --live: show each frame in a window, with the lidar's beams, the speed (km/h, top
+    /// left) and the reward (below it) drawn; closing the window stops.
+    #[arg(long, requires = "live")]
+    show: bool,
     #[command(flatten)]
     sight: SightArgs,
     /// Print JSON.
@@ -156,6 +161,58 @@ impl Sight {
             lidar_picture(frame, lidar, &scan, path)?;
         }
         Ok(())
+    }
+}
+
+/// The `rtrl check --live --show` window: what the agent sees, as it changes.
+struct ShownSight {
+    window: minifb::Window,
+    pixels: Vec<u32>,
+}
+
+impl ShownSight {
+    const TITLE: &str = "rtrl check";
+    const TEXT: [u8; 4] = [255, 255, 0, 255];
+
+    fn open(width: usize, height: usize, (x, y): (i32, i32)) -> anyhow::Result<Self> {
+        let mut window =
+            minifb::Window::new(Self::TITLE, width, height, minifb::WindowOptions::default())
+                .map_err(|e| anyhow::anyhow!("opening the `{}` window: {e}", Self::TITLE))?;
+        window.set_target_fps(0);
+        window.set_position(x as isize, y as isize);
+        Ok(Self {
+            window,
+            pixels: vec![0; width * height],
+        })
+    }
+
+    /// Draws `frame` with the beams of `scan`, the speed and the reward; false once the
+    /// window was closed.
+    fn show(
+        &mut self,
+        frame: &Frame,
+        scan: Option<(&Lidar, Vec<f32>)>,
+        speed: Option<f64>,
+        reward: Option<f64>,
+    ) -> anyhow::Result<bool> {
+        if !self.window.is_open() {
+            return Ok(false);
+        }
+        let (width, height) = (frame.width() as usize, frame.height() as usize);
+        let mut rgba = frame.rgba().to_vec();
+        if let Some((lidar, scan)) = scan {
+            draw_lidar(&mut rgba, width, height, lidar, &scan);
+        }
+        let figure = |value: Option<f64>| value.map_or("-".into(), |v| format!("{v:.2}"));
+        draw_text(&mut rgba, width, (8, 8), 3, &figure(speed), Self::TEXT);
+        draw_text(&mut rgba, width, (32, 8), 3, &figure(reward), Self::TEXT);
+        for (pixel, rgba) in self.pixels.iter_mut().zip(rgba.chunks_exact(4)) {
+            *pixel = u32::from_be_bytes([0, rgba[0], rgba[1], rgba[2]]);
+        }
+        self.window
+            .update_with_buffer(&self.pixels, width, height)
+            .map_err(|e| anyhow::anyhow!("drawing the `{}` window: {e}", Self::TITLE))?;
+        Ok(true)
     }
 }
 
@@ -271,6 +328,14 @@ fn check_live(args: &CheckArgs, config: &Config) -> anyhow::Result<()> {
     if let Err(e) = telemetry.wait_newer(0, Duration::from_secs(2)) {
         tracing::warn!("{e}; carrying on without speed");
     }
+    let mut shown = args
+        .show
+        .then(|| {
+            // Below the captured window, so that it never covers what it shows.
+            let (x, y) = window.position();
+            ShownSight::open(width, height, (x, y + height as i32 + 40))
+        })
+        .transpose()?;
     let stop = crate::stop::stop_flag()?;
     let (mut capture_us, mut observe_us) = (Vec::new(), Vec::new());
     let mut index = 0;
@@ -308,6 +373,16 @@ fn check_live(args: &CheckArgs, config: &Config) -> anyhow::Result<()> {
         }
         if index % args.every.max(1) == 0 {
             sight.picture(&frame, &out.join(format!("check-{index:06}.png")))?;
+        }
+        if let Some(shown) = &mut shown
+            && !shown.show(
+                &frame,
+                sight.observer.newest_scan(),
+                speed.map(f64::from),
+                reward,
+            )?
+        {
+            break;
         }
         index += 1;
     }

@@ -1,12 +1,15 @@
 //! `rtrl run`: drives a saved policy (through the pure-Rust `policy` crate, with or without
-//! libtorch) on the synthetic track or the live game, and prints its laps.
+//! libtorch) on the synthetic track, the live game, or an `rtrl sim` window it opens
+//! (`--watch`), and prints its laps.
 
+use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
 
 use anyhow::Context;
 use clap::Args;
-use env::{Env, LiveProfile, LiveRacing, RealTimeEnv};
+use env::{Env, LiveConfig, LiveProfile, LiveRacing, RealTimeEnv};
 use learn::run_folder::{CONFIG_KEY, POLICY_FILE};
 use learn::{EpisodeReport, Evaluation, LapSummary, evaluate_until};
 use policy::{Policy, PolicyFile};
@@ -30,6 +33,10 @@ pub struct RunArgs {
     /// With --live: overrides `[live] profile` (sim or trackmania).
     #[arg(long, requires = "live")]
     profile: Option<LiveProfile>,
+    /// Open an `rtrl sim` window on the policy's track and drive it live there (keep the
+    /// window focused: it gets the keys); the window closes when the laps are done.
+    #[arg(long, conflicts_with_all = ["live", "profile"])]
+    watch: bool,
     /// One JSON object per lap, then the summary.
     #[arg(long)]
     json: bool,
@@ -53,10 +60,27 @@ pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
     if let Some(profile) = args.profile {
         live.profile = profile;
     }
+    // Opened before the Ctrl-C handler: the window is this command's child, closed (by PID)
+    // when `_window` drops, on every exit path.
+    let _window = if args.watch {
+        let window = SimWindow::open(&config.sim.track)?;
+        live = LiveConfig {
+            profile: LiveProfile::Sim,
+            telemetry: window.telemetry.clone(),
+            track: config.sim.track.clone(),
+            path: None,
+            window: None,
+            ..live
+        };
+        Some(window)
+    } else {
+        None
+    };
+    let live_game = args.live || args.watch;
     // Ctrl-C and SIGTERM end the lap being driven: the env is dropped at once, and with it
     // every key it held.
     let stop = crate::stop::stop_flag()?;
-    let (driven, live_loop) = if args.live {
+    let (driven, live_loop) = if live_game {
         let racing = config.racing();
         let interface = LiveRacing::connect(&live, &racing, &local.keyboard)?;
         let mut env = RealTimeEnv::new(interface, racing.timing.clone())?;
@@ -74,7 +98,7 @@ pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
     }
     let reports: Vec<EpisodeReport> = driven.laps.into_iter().map(|e| e.report).collect();
     print_laps(&reports, args.json)?;
-    let track = match (args.live, live.profile) {
+    let track = match (live_game, live.profile) {
         (false, _) => config.world_name(),
         (true, LiveProfile::Sim) => live.track.clone(),
         (true, LiveProfile::Trackmania) => live.map.clone().unwrap_or_else(|| "TrackMania".into()),
@@ -92,6 +116,46 @@ pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// An `rtrl sim` window this process started (`rtrl run --watch`), closed when dropped.
+struct SimWindow {
+    child: Child,
+    /// Where it serves telemetry.
+    telemetry: String,
+}
+
+impl SimWindow {
+    /// Starts `rtrl sim --track TRACK --port 0` and reads the telemetry address it prints.
+    fn open(track: &str) -> anyhow::Result<Self> {
+        let exe = std::env::current_exe().context("finding the rtrl binary")?;
+        let mut child = Command::new(exe)
+            .args(["sim", "--track", track, "--port", "0"])
+            .stdout(Stdio::piped())
+            .spawn()
+            .context("starting the rtrl sim window")?;
+        let mut line = String::new();
+        let stdout = child.stdout.take().expect("piped stdout");
+        let read = BufReader::new(stdout).read_line(&mut line);
+        let mut window = Self {
+            child,
+            telemetry: String::new(),
+        };
+        read.context("reading the rtrl sim window's first line")?;
+        window.telemetry = line
+            .trim()
+            .rsplit_once("telemetry on ")
+            .map(|(_, address)| address.to_owned())
+            .with_context(|| format!("rtrl sim did not start (it printed {line:?})"))?;
+        Ok(window)
+    }
+}
+
+impl Drop for SimWindow {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }
 
 /// The laps `rtrl run` drove to their end, and the one it was stopped during (0-based).

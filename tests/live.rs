@@ -3,6 +3,7 @@
 
 use std::io::Read;
 use std::net::TcpListener;
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -14,8 +15,8 @@ use env::{
 
 mod common;
 use common::{
-    Running, focus_sim_window, newest_frame, oval_policy, rtrl, rtrl_on_cpu, start_sim,
-    take_display, telemetry_stream, text,
+    Running, Spawned, focus_sim_window, newest_frame, oval_policy, rtrl, rtrl_on_cpu, start_sim,
+    take_display, telemetry_stream, text, xdotool,
 };
 
 fn live_config(address: &str) -> LiveConfig {
@@ -362,6 +363,105 @@ fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
     assert!(timing["steps"].as_u64().unwrap() as f64 > 0.9 * lap_time * 20.0);
     // Steps start on schedule: within half a step (a loaded machine measured 12 ms p99).
     assert!(timing["jitter_p99_ms"].as_f64().unwrap() < 25.0, "{timing}");
+}
+
+#[test]
+fn check_live_show_draws_the_beams_the_speed_and_the_reward_in_its_window() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    // Small enough that the check window fits below the sim window on Xvfb's 1280×1024.
+    let (_sim, address) = start_sim(&["--autopilot", "--size", "640x320"]);
+    let sim = xdotool(&["search", "--sync", "--name", "^rtrl-sim$"]);
+    xdotool(&[
+        "windowmove",
+        "--sync",
+        sim.lines().next().unwrap(),
+        "0",
+        "0",
+    ]);
+    let dir = tempfile::tempdir().unwrap();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tracks/paths/classic.path.json");
+    let _check = Spawned::start(&[
+        "check",
+        "--live",
+        "--show",
+        "--telemetry",
+        &address,
+        "--path",
+        path.to_str().unwrap(),
+        "--out",
+        dir.path().join("pictures").to_str().unwrap(),
+        "--every",
+        "1000000",
+    ]);
+    xdotool(&["search", "--sync", "--name", "^rtrl check$"]);
+    std::thread::sleep(Duration::from_secs(2));
+    let shot = dir.path().join("shot");
+    let captured = rtrl(&[
+        "capture",
+        "--window",
+        "rtrl check",
+        "--out",
+        shot.to_str().unwrap(),
+        "--seconds",
+        "0.5",
+        "--fps",
+        "4",
+    ]);
+    assert!(captured.status.success(), "{}", text(&captured.stderr));
+    let picture = image::open(shot.join("000001.png")).unwrap().to_rgba8();
+    assert_eq!(picture.dimensions(), (640, 320));
+    let count = |rgba: [u8; 4]| picture.pixels().filter(|p| p.0 == rgba).count();
+    // 19 blue beams, each ending in a red square; the yellow figures of speed and reward.
+    assert!(
+        count([40, 120, 255, 255]) > 2_000,
+        "beams: {}",
+        count([40, 120, 255, 255])
+    );
+    assert!(
+        count([255, 40, 40, 255]) >= 19 * 20,
+        "hits: {}",
+        count([255, 40, 40, 255])
+    );
+    assert!(
+        count([255, 255, 0, 255]) > 100,
+        "figures: {}",
+        count([255, 255, 0, 255])
+    );
+}
+
+#[test]
+fn run_watch_opens_a_sim_window_and_the_policy_finishes_a_lap_in_it() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_, training, run) = oval_policy();
+    let driven = rtrl_on_cpu(
+        training,
+        &[
+            "run",
+            "--watch",
+            "--policy",
+            run.to_str().unwrap(),
+            "--json",
+        ],
+    );
+    assert!(driven.status.success(), "{}", text(&driven.stderr));
+    let printed = json_lines(&text(&driven.stdout));
+    assert_eq!(printed[0]["finished"], true, "{printed:?}");
+    assert_eq!(printed[1]["track"], "oval", "{}", printed[1]);
+    assert!(printed[1]["live_loop"]["steps"].as_u64().unwrap() > 0);
+    // The window it opened closed with it.
+    let windows = Command::new("xdotool")
+        .args(["search", "--name", "rtrl-sim"])
+        .output()
+        .unwrap();
+    assert!(
+        text(&windows.stdout).trim().is_empty(),
+        "{}",
+        text(&windows.stdout)
+    );
 }
 
 #[test]

@@ -241,6 +241,11 @@ impl GdiCapture {
         (self.width, self.height)
     }
 
+    /// The client area's top-left corner on the screen.
+    pub fn position(&self) -> Result<(i32, i32), WindowError> {
+        client_rect(self.window).map(|area| (area.left, area.top))
+    }
+
     /// Copies the client area into `rgba` (`4 × width × height` bytes, alpha 255) and returns
     /// the instant the pixels arrived. A window resized since `open` is an error, not a
     /// cropped frame.

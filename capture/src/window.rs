@@ -103,6 +103,8 @@ enum Backend {
 /// A window that frames are captured from.
 pub struct WindowCapture {
     title: String,
+    /// The window's top-left corner on the screen when it was opened.
+    position: (i32, i32),
     width: u32,
     height: u32,
     backend: Backend,
@@ -181,6 +183,7 @@ impl WindowCapture {
         let backend = Self::backend(window, width, height, method)?;
         Ok(Self {
             title: title.to_owned(),
+            position: (x, y),
             width,
             height,
             backend,
@@ -229,6 +232,7 @@ impl WindowCapture {
         let (width, height) = gdi.size();
         Ok(Self {
             title: title.to_owned(),
+            position: gdi.position()?,
             width,
             height,
             backend: Backend::Gdi(gdi),
@@ -243,6 +247,11 @@ impl WindowCapture {
         _method: CaptureMethod,
     ) -> Result<Backend, WindowError> {
         Ok(Backend::Xcap(window))
+    }
+
+    /// Where the window's top-left corner was on the screen when it was opened.
+    pub fn position(&self) -> (i32, i32) {
+        self.position
     }
 
     pub fn title(&self) -> &str {
