@@ -613,7 +613,15 @@ fn a_short_live_training_run_checkpoints_and_its_samples_are_valid() {
     assert!(steps <= live["worker"]["steps"].as_u64().unwrap());
 
     // The dashboard follows the loop as it drives: period and timeouts at each episode's end.
-    let scalars = common::tensorboard_scalars(&run);
+    let scalars = common::tensorboard_scalars(
+        &run,
+        &[
+            "loop/timeouts",
+            "loop/start_jitter_p99_ms",
+            "loop/observation_age_p50_ms",
+            "loss/critic",
+        ],
+    );
     let periods = scalars["loop/mean_period_ms"].as_array().unwrap();
     assert_eq!(periods.len(), episodes.len(), "{scalars}");
     assert!(
@@ -622,17 +630,6 @@ fn a_short_live_training_run_checkpoints_and_its_samples_are_valid() {
             .all(|p| (p[1].as_f64().unwrap() - 50.0).abs() < 1.0),
         "{scalars}"
     );
-    for tag in [
-        "loop/timeouts",
-        "loop/start_jitter_p99_ms",
-        "loop/observation_age_p50_ms",
-        "loss/critic",
-    ] {
-        assert!(
-            !scalars[tag].as_array().unwrap().is_empty(),
-            "{tag}: {scalars}"
-        );
-    }
 }
 
 #[test]

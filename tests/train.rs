@@ -98,7 +98,19 @@ fn train_writes_a_run_that_resumes_runs_and_plots() {
 
     // TensorBoard reads both sessions' event files: every training episode's return, each
     // update report's losses, the evaluations, at their env steps.
-    let scalars = tensorboard_scalars(&run);
+    let scalars = tensorboard_scalars(
+        &run,
+        &[
+            "loss/actor",
+            "policy/alpha",
+            "policy/entropy",
+            "speed/updates_per_second",
+            "speed/env_steps_per_second",
+            "eval/return",
+            "eval/finished_fraction",
+            "train/finished_laps",
+        ],
+    );
     let trained_after = after.iter().filter(|e| e["evaluation"] == false).count();
     let returns = scalars["train/return"].as_array().unwrap();
     assert_eq!(returns.len(), trained_after, "{scalars}");
@@ -110,21 +122,6 @@ fn train_writes_a_run_that_resumes_runs_and_plots() {
     );
     let critic_losses = scalars["loss/critic"].as_array().unwrap();
     assert_eq!(critic_losses.len(), lines(&run.join("updates.jsonl")).len());
-    for tag in [
-        "loss/actor",
-        "policy/alpha",
-        "policy/entropy",
-        "speed/updates_per_second",
-        "speed/env_steps_per_second",
-        "eval/return",
-        "eval/finished_fraction",
-        "train/finished_laps",
-    ] {
-        assert!(
-            !scalars[tag].as_array().unwrap().is_empty(),
-            "{tag}: {scalars}"
-        );
-    }
 
     // The policy drives on its own, with the observation settings it was trained with.
     let driven = rtrl(&[

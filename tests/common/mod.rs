@@ -366,9 +366,9 @@ pub fn start_server(config: &str, port: u16, extra: &[&str]) -> Spawned {
 }
 
 /// A run folder's TensorBoard scalars as the `tensorboard` package reads them: each tag's
-/// `[step, value]` pairs. Python is the venv's that `./x setup` wrote into
-/// `.cargo/config.toml` as `RTRL_PYTHON`.
-pub fn tensorboard_scalars(run: &std::path::Path) -> serde_json::Value {
+/// `[step, value]` pairs, with at least one for each tag of `expected`. Python is the venv's
+/// that `./x setup` wrote into `.cargo/config.toml` as `RTRL_PYTHON`.
+pub fn tensorboard_scalars(run: &std::path::Path, expected: &[&str]) -> serde_json::Value {
     const READ: &str = "
 import json, sys
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -385,5 +385,10 @@ print(json.dumps({tag: [[s.step, s.value] for s in events.Scalars(tag)]
         .output()
         .unwrap_or_else(|e| panic!("running {python}: {e}"));
     assert!(out.status.success(), "{}", text(&out.stderr));
-    serde_json::from_slice(&out.stdout).expect("the scalars as JSON")
+    let scalars: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    for tag in expected {
+        let points = scalars[tag].as_array().map_or(0, Vec::len);
+        assert!(points > 0, "no {tag} in {scalars}");
+    }
+    scalars
 }
