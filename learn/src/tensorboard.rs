@@ -181,9 +181,9 @@ mod tests {
 
     #[test]
     fn the_checksum_is_tfrecords_masked_crc32c() {
-        // CRC-32C("123456789") = 0xe3069283, TFRecord's mask applied by hand.
-        let crc: u32 = 0xe306_9283;
-        let masked = ((crc >> 15) | (crc << 17)).wrapping_add(0xa282_ead8);
-        assert_eq!(masked_crc(b"123456789"), masked);
+        // CRC-32C("123456789") is the check value 0xe3069283 (RFC 3720, B.4); TFRecord's mask
+        // rotates it right by 15 bits and adds 0xa282ead8: 0xc78ab0e5.
+        assert_eq!(crc32c::crc32c(b"123456789"), 0xe306_9283);
+        assert_eq!(masked_crc(b"123456789"), 0xc78a_b0e5);
     }
 }
