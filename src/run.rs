@@ -6,13 +6,16 @@ use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use capture::{CaptureMethod, WindowCapture};
 use clap::Args;
 use env::{Env, LiveConfig, LiveProfile, LiveRacing, RealTimeEnv};
 use learn::run_folder::{CONFIG_KEY, POLICY_FILE};
 use learn::{EpisodeReport, Evaluation, LapSummary, evaluate_until};
 use policy::{Policy, PolicyFile};
+use tracks::game::WINDOW_TITLE;
 
 use crate::config::Config;
 
@@ -126,7 +129,8 @@ struct SimWindow {
 }
 
 impl SimWindow {
-    /// Starts `rtrl sim --track TRACK --port 0` and reads the telemetry address it prints.
+    /// Starts `rtrl sim --track TRACK --port 0`, reads the telemetry address it prints, and
+    /// waits (up to 10 s) until its window is on the screen, ready to be captured.
     fn open(track: &str) -> anyhow::Result<Self> {
         let exe = std::env::current_exe().context("finding the rtrl binary")?;
         let mut child = Command::new(exe)
@@ -147,6 +151,13 @@ impl SimWindow {
             .rsplit_once("telemetry on ")
             .map(|(_, address)| address.to_owned())
             .with_context(|| format!("rtrl sim did not start (it printed {line:?})"))?;
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while let Err(error) = WindowCapture::open(WINDOW_TITLE, None, CaptureMethod::Auto) {
+            if Instant::now() > deadline {
+                return Err(error).context("the rtrl sim window did not appear within 10 s");
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
         Ok(window)
     }
 }
