@@ -436,17 +436,15 @@ fn run_watch_opens_a_sim_window_and_the_policy_finishes_a_lap_in_it() {
     let Some(_display) = take_display() else {
         return;
     };
-    let (_, training, run) = oval_policy();
-    let driven = rtrl_on_cpu(
-        training,
-        &[
-            "run",
-            "--watch",
-            "--policy",
-            run.to_str().unwrap(),
-            "--json",
-        ],
-    );
+    // The README's first command, with the policy shipped to be watched on the oval.
+    let policy = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/oval-keys.safetensors");
+    let driven = rtrl(&[
+        "run",
+        "--watch",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--json",
+    ]);
     assert!(driven.status.success(), "{}", text(&driven.stderr));
     let printed = json_lines(&text(&driven.stdout));
     assert_eq!(printed[0]["finished"], true, "{printed:?}");
