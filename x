@@ -190,6 +190,16 @@ case "${1:-help}" in
   setup) setup ;;
   build) setup; cargo build --release --bin rtrl ;;
   build-play) cargo build --release --bin rtrl --no-default-features ;;
+  install)
+    # The release binary finds libtorch through its rpath, so a copy runs from anywhere.
+    setup; cargo build --release --bin rtrl
+    dest=${CARGO_HOME:-$HOME/.cargo}/bin
+    mkdir -p "$dest" && install -m 755 target/release/rtrl "$dest/rtrl"
+    say "installed $dest/rtrl"
+    command -v rtrl >/dev/null || say "$dest is not on your PATH: add it (rustup's installer does)" ;;
+  tensorboard)
+    shift; setup_torch; setup_tensorboard
+    exec "$VENV/bin/python" -m tensorboard.main --logdir runs "$@" ;;
   train)
     shift; setup
     cargo build --release --bin rtrl
@@ -210,6 +220,8 @@ case "${1:-help}" in
 ./x build      set up, then build target/release/rtrl
 ./x build-play build target/release/rtrl without libtorch (the play side: no set-up needed)
 ./x train ...  set up, build, then run \`rtrl train ...\` on the built-in track
+./x install    set up, build, then copy target/release/rtrl to ~/.cargo/bin (on rustup's PATH)
+./x tensorboard ...  serve TensorBoard on the runs in runs/ (http://localhost:6006)
 ./x test ...   set up, start Xvfb + openbox when no display is set, run \`cargo test --workspace ...\`,
                then the libtorch-free build's tests (\`--no-default-features\`), then the
                Windows program's under Wine (tests/wine.rs)

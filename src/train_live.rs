@@ -114,8 +114,8 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
     if live_loop.timeouts > 0 {
         tracing::warn!(
             timeouts = live_loop.timeouts,
-            "time steps timed out: the machine could not keep the rate (see the README's \
-             TrackMania guide, \"time-step timeouts\")"
+            "time steps timed out: the machine could not keep the rate (see \
+             docs/trackmania.md, \"time step timed out\")"
         );
     }
     Ok(())

@@ -176,23 +176,19 @@ fn live_capture_on_wayland_or_without_x_says_why() {
 }
 
 #[test]
-fn the_readme_config_is_the_default_config() {
-    let readme =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
-    let section = &readme[readme.find("## Config").expect("a Config section")..];
+fn the_documented_config_is_the_default_config() {
+    let page =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/config.md")).unwrap();
+    let section = &page[page.find("# Config").expect("a Config page")..];
     let start = section.find("```toml\n").expect("a toml block") + "```toml\n".len();
     let block = &section[start..start + section[start..].find("```").unwrap()];
     let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("readme.toml");
+    let path = dir.path().join("documented.toml");
     std::fs::write(&path, block).unwrap();
-    let from_readme = rtrl(&["--config", path.to_str().unwrap(), "config"]);
-    assert!(
-        from_readme.status.success(),
-        "{}",
-        text(&from_readme.stderr)
-    );
+    let documented = rtrl(&["--config", path.to_str().unwrap(), "config"]);
+    assert!(documented.status.success(), "{}", text(&documented.stderr));
     let defaults = rtrl(&["config"]);
-    assert_eq!(text(&from_readme.stdout), text(&defaults.stdout));
+    assert_eq!(text(&documented.stdout), text(&defaults.stdout));
 }
 
 #[test]
