@@ -29,6 +29,9 @@ fn shell_lines() -> Vec<String> {
     lines
 }
 
+// The README's commands are the default build's: the libtorch-free build takes `train`'s
+// arguments only to refuse it with the reason (tests/cli.rs).
+#[cfg(feature = "torch")]
 #[test]
 fn every_rtrl_command_in_the_readme_parses_as_typed() {
     let lines = shell_lines();
