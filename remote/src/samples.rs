@@ -20,6 +20,31 @@ use env::{Delays, ImageShape, Observation};
 use learn::{ReplayMemory, Transition};
 use policy::InputShape;
 
+/// A live loop's figures as an episode summary carries them, and back.
+impl From<learn::LoopFigures> for proto::LoopFigures {
+    fn from(figures: learn::LoopFigures) -> Self {
+        Self {
+            mean_period_ms: figures.mean_period_ms,
+            jitter_p99_ms: figures.jitter_p99_ms,
+            observation_age_p50_ms: figures.observation_age_p50_ms,
+            observation_age_p99_ms: figures.observation_age_p99_ms,
+            timeouts: figures.timeouts,
+        }
+    }
+}
+
+impl From<proto::LoopFigures> for learn::LoopFigures {
+    fn from(figures: proto::LoopFigures) -> Self {
+        Self {
+            mean_period_ms: figures.mean_period_ms,
+            jitter_p99_ms: figures.jitter_p99_ms,
+            observation_age_p50_ms: figures.observation_age_p50_ms,
+            observation_age_p99_ms: figures.observation_age_p99_ms,
+            timeouts: figures.timeouts,
+        }
+    }
+}
+
 /// One transition, owned: what a worker took and what the trainer rebuilds.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OwnedStep {

@@ -245,13 +245,7 @@ impl RemoteTrainer {
                 evaluation: false,
                 wall_seconds: counters.wall_seconds,
                 worker: Some(batch.worker.clone()),
-                live_loop: episode.live_loop.map(|l| LoopFigures {
-                    mean_period_ms: l.mean_period_ms,
-                    jitter_p99_ms: l.jitter_p99_ms,
-                    observation_age_p50_ms: l.observation_age_p50_ms,
-                    observation_age_p99_ms: l.observation_age_p99_ms,
-                    timeouts: l.timeouts,
-                }),
+                live_loop: episode.live_loop.map(LoopFigures::from),
             };
             on_event(TrainerEvent::Train(TrainEvent::Episode(&report)));
         }

@@ -19,7 +19,7 @@ use tokio_stream::StreamExt;
 
 use super::link::{InProcessWorker, WorkerLink};
 use super::nats::{self, Backoff, Connection, Credentials, Reachability, Role};
-use super::proto::{EpisodeSummary, LoopFigures, SampleBatch, Weights};
+use super::proto::{EpisodeSummary, SampleBatch, Weights};
 use super::samples::{OwnedStep, SampleDecoder, SampleEncoder};
 use super::{RemoteConfig, RemoteError, Swap, weights};
 use env::{Env, ObservationSpace};
@@ -296,13 +296,9 @@ pub fn run<E: Env>(
             })?;
             if step.done() {
                 report.episodes += 1;
-                summary.live_loop = env.loop_report().map(|r| LoopFigures {
-                    mean_period_ms: r.mean_period_ms,
-                    jitter_p99_ms: r.jitter_p99_ms,
-                    observation_age_p50_ms: r.observation_age_p50_ms,
-                    observation_age_p99_ms: r.observation_age_p99_ms,
-                    timeouts: r.timeouts,
-                });
+                summary.live_loop = env
+                    .loop_report()
+                    .map(|report| learn::LoopFigures::from(&report).into());
                 on_event(WorkerEvent::Episode(&summary));
                 encoder.episode(summary);
                 flush(&mut encoder, &mut last_batch, &mut on_event)?;
