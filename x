@@ -122,25 +122,28 @@ ensure_display() {
   say "started Xvfb (pid $xvfb) and openbox (pid $wm) on $DISPLAY"
 }
 
-# The libtorch-free build, what the gaming PC runs: its tree holds no tch, and its tests pass,
-# among them a policy trained by the default build driven by it, live and in the synthetic env.
-# It shares target/ with the default build (cargo keeps both feature sets' artifacts apart);
-# the default build's rtrl is copied aside first, since target/debug/rtrl becomes this one.
+# The libtorch-free build, what the gaming PC runs: its tree holds no tch, and the tests of what
+# the feature changes pass: the policy and remote crates (remote without its trainer), rtrl's
+# unit tests and its CLI tests (the commands that learn refuse and say what to use instead), and
+# this rtrl driving the sim window with the shipped oval policy. Every other test runs code that
+# is the same in both builds, and runs once, in the default build; the Windows program (this
+# build for Windows) runs its own tests under Wine. It shares target/ with the default build
+# (cargo keeps both feature sets' artifacts apart). "$@": cargo test's arguments.
 test_play_build() {
   say "the libtorch-free build (cargo test --no-default-features)"
   if cargo tree -p rtrl --no-default-features -e normal,build --prefix none | grep -qE '^(tch|torch-sys) '; then
     say "the libtorch-free build links tch:"; cargo tree -p rtrl --no-default-features -i tch; exit 1
   fi
-  cargo build --bin rtrl
-  cp target/debug/rtrl target/rtrl-with-torch
-  RTRL_TORCH_BIN="$PWD/target/rtrl-with-torch" \
-    cargo test -p rtrl -p policy -p remote --no-default-features "$@"
+  cargo test -p policy -p remote --no-default-features "$@"
+  cargo test -p rtrl --no-default-features --bin rtrl --test cli "$@"
+  cargo test -p rtrl --no-default-features --test live -- --exact \
+    run_watch_opens_a_sim_window_and_the_policy_finishes_a_lap_in_it
 }
 
-# The Windows program, rtrl.exe: the libtorch-free build for $WINDOWS_TARGET. "$@": cargo flags
-# (--release).
+# The Windows program, rtrl.exe: the libtorch-free build for $WINDOWS_TARGET, in release (what
+# ships in the zip is what the Wine tests run, and one build serves both).
 build_windows() {
-  cargo build --target "$WINDOWS_TARGET" --no-default-features --bin rtrl "$@"
+  cargo build --target "$WINDOWS_TARGET" --no-default-features --bin rtrl --release
 }
 
 # Wine 8 (Debian 12) keeps its loader outside PATH.
@@ -158,7 +161,7 @@ wine_loader() {
 test_windows() {
   say "the Windows program under Wine (cargo test --test wine -- --ignored)"
   build_windows
-  local dir=target/$WINDOWS_TARGET/debug
+  local dir=target/$WINDOWS_TARGET/release
   x86_64-w64-mingw32-gcc -O2 -shared -o "$dir/bcryptprimitives.dll" \
     tests/wine/bcryptprimitives.c -ladvapi32
   export RTRL_WINE RTRL_WINDOWS_EXE="$PWD/$dir/rtrl.exe"
@@ -174,7 +177,7 @@ test_windows() {
 # dist/rtrl-windows-x86_64.zip: rtrl.exe (release, stripped), the OpenPlanet plugin folder and
 # the Windows quick start. Nothing else is needed on the gaming PC.
 dist_windows() {
-  build_windows --release
+  build_windows
   local name=rtrl-windows-x86_64 stage=target/dist
   rm -rf "$stage/$name" && mkdir -p "$stage/$name/OpenplanetPlugin/rtrl" dist
   x86_64-w64-mingw32-strip -o "$stage/$name/rtrl.exe" "target/$WINDOWS_TARGET/release/rtrl.exe"
@@ -206,11 +209,15 @@ case "${1:-help}" in
     target/release/rtrl train "$@" ;;
   test)
     shift; setup; ensure_display
+    # Tests run two at a time, one a core. Their networks are small: libtorch's second thread
+    # buys nothing (the SAC pendulum test alone: 151 s on two threads, 149 s on one) and two
+    # tests with two threads each make libtorch's threads wait on each other.
+    export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
     cargo test --workspace "$@"
     test_play_build "$@"
     test_windows ;;
   test-windows) shift; setup; ensure_display; test_windows "$@" ;;
-  build-windows) build_windows --release ;;
+  build-windows) build_windows ;;
   dist)
     [ "${2:-}" = windows ] || { say "usage: ./x dist windows"; exit 2; }
     dist_windows ;;

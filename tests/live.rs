@@ -15,9 +15,11 @@ use env::{
 
 mod common;
 use common::{
-    Running, Spawned, focus_sim_window, newest_frame, oval_policy, rtrl, rtrl_on_cpu, start_sim,
+    Running, Spawned, focus_sim_window, newest_frame, rtrl, shipped_oval_policy, start_sim,
     take_display, telemetry_stream, text, xdotool,
 };
+#[cfg(feature = "torch")]
+use common::{oval_policy, rtrl_on_cpu};
 
 fn live_config(address: &str) -> LiveConfig {
     LiveConfig {
@@ -303,13 +305,12 @@ fn live_toml(address: &str, track: &str) -> String {
     format!("[live]\ntelemetry = \"{address}\"\ntrack = \"{track}\"\ntelemetry_timeout = 5.0\n")
 }
 
+#[cfg(feature = "torch")]
 #[test]
 fn a_policy_trained_in_the_synthetic_env_finishes_the_oval_live_at_20_hz() {
     let Some(_display) = take_display() else {
         return;
     };
-    // Trained by the default build; in the libtorch-free build, by the one RTRL_TORCH_BIN
-    // names, and driven by this one.
     let (dir, training, run) = oval_policy();
 
     // This build drives the saved policy through the same lap in the synthetic env, to the
@@ -437,12 +438,11 @@ fn run_watch_opens_a_sim_window_and_the_policy_finishes_a_lap_in_it() {
         return;
     };
     // The README's first command, with the policy shipped to be watched on the oval.
-    let policy = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/oval-keys.safetensors");
     let driven = rtrl(&[
         "run",
         "--watch",
         "--policy",
-        policy.to_str().unwrap(),
+        shipped_oval_policy().to_str().unwrap(),
         "--json",
     ]);
     assert!(driven.status.success(), "{}", text(&driven.stderr));
@@ -467,7 +467,7 @@ fn ctrl_c_during_a_live_lap_ends_it_and_lets_every_key_go() {
     let Some(_display) = take_display() else {
         return;
     };
-    let (dir, _, run) = oval_policy();
+    let dir = tempfile::tempdir().unwrap();
     let (_sim, address) = start_sim(&["--track", "oval"]);
     focus_sim_window();
     let local = dir.path().join("live-ctrl-c.toml");
@@ -477,14 +477,14 @@ fn ctrl_c_during_a_live_lap_ends_it_and_lets_every_key_go() {
         Command::new(env!("CARGO_BIN_EXE_rtrl"))
             .args(["--config", local.to_str().unwrap(), "--device", "cpu"])
             .args(["run", "--live", "--profile", "sim", "--episodes", "5"])
-            .args(["--policy", run.to_str().unwrap()])
+            .args(["--policy", shipped_oval_policy().to_str().unwrap()])
             .env_remove("RTRL_CONFIG")
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
             .expect("start rtrl run --live"),
     );
-    // The trained policy drives the first lap with the accelerator held.
+    // The policy drives the first lap with the accelerator held.
     let deadline = Instant::now() + Duration::from_secs(30);
     while newest_frame(&mut stream).gas != 1.0 {
         assert!(Instant::now() < deadline, "the policy never pressed gas");

@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 use std::process::Command;
 
-use common::{rtrl, text};
+use common::{rtrl, shipped_oval_policy, text};
 
 const README: &str = include_str!("../README.md");
 
@@ -84,7 +84,7 @@ fn every_x_command_in_the_readme_is_one_x_knows() {
 
 #[test]
 fn the_policy_the_readme_suggests_drives_its_track() {
-    let policy = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/oval-keys.safetensors");
+    let policy = shipped_oval_policy();
     assert!(
         README.contains("policies/oval-keys.safetensors"),
         "the README names the policy it tests"

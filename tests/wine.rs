@@ -1,14 +1,14 @@
 //! The Windows program, `rtrl.exe` (the libtorch-free build for `x86_64-pc-windows-gnu`), run
-//! under Wine on the X display: its telemetry server read by the Linux client, a policy driven
-//! in the synthetic env to the Linux build's lap time, the live stack on Windows code paths
-//! (GDI capture, scan-code keys, telemetry), a Windows worker feeding a Linux trainer through a
-//! TLS NATS server, the writers, and the errors a user meets first.
+//! under Wine on the X display: its telemetry server read by the Linux client, the policy shipped
+//! in `policies/` driven in the synthetic env to the Linux build's lap time, the live stack on
+//! Windows code paths (GDI capture, scan-code keys, telemetry), a Windows worker feeding a Linux
+//! trainer through a TLS NATS server, the writers, and the errors a user meets first.
 //!
 //! `./x test` builds the exe (`./x build-windows`), puts the `bcryptprimitives.dll` that Wine 8
 //! lacks beside it, and runs these with `RTRL_WINDOWS_EXE` and `RTRL_WINE` set; a plain
 //! `cargo test` leaves them out (they are ignored), since they need Wine and MinGW.
 
-#![cfg(feature = "torch")] // the policy they drive is trained by this build
+#![cfg(feature = "torch")] // the Windows worker's trainer is this build
 
 mod common;
 
@@ -18,8 +18,8 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use common::{
-    Spawned, focus_sim_window, free_port, oval_policy, rtrl, start_server, start_sim_command,
-    take_display, text,
+    Spawned, focus_sim_window, free_port, rtrl, shipped_oval_config, shipped_oval_policy,
+    start_server, start_sim_command, take_display, text,
 };
 use reward::TelemetryClient;
 
@@ -88,7 +88,7 @@ fn live_config(dir: &Path, address: &str) -> PathBuf {
 
 /// `rtrl.exe run --live --profile sim --policy P` with `[live]` at `address`.
 fn drive_live(dir: &Path, address: &str) -> Output {
-    let (_, _, run) = oval_policy();
+    let policy = shipped_oval_policy();
     let config = live_config(dir, address);
     windows_output(&[
         "--config",
@@ -100,7 +100,7 @@ fn drive_live(dir: &Path, address: &str) -> Output {
         "--profile",
         "sim",
         "--policy",
-        &windows_path(run),
+        &windows_path(&policy),
         "--json",
     ])
 }
@@ -136,7 +136,7 @@ fn the_windows_sim_serves_telemetry_that_the_linux_client_reads_to_the_finish() 
 #[test]
 #[ignore = "needs Wine and the Windows build: ./x test runs it"]
 fn the_windows_build_drives_a_policy_to_the_linux_lap_time() {
-    let (_, config, run) = oval_policy();
+    let (config, policy) = (shipped_oval_config(), shipped_oval_policy());
     let args = |config: &str, run: &str| {
         [
             "--config", config, "--device", "cpu", "run", "--policy", run, "--json",
@@ -144,13 +144,13 @@ fn the_windows_build_drives_a_policy_to_the_linux_lap_time() {
         .map(str::to_owned)
     };
     let linux = rtrl(
-        &args(config.to_str().unwrap(), run.to_str().unwrap())
+        &args(config.to_str().unwrap(), policy.to_str().unwrap())
             .each_ref()
             .map(String::as_str),
     );
     assert!(linux.status.success(), "{}", text(&linux.stderr));
     let windows = windows_output(
-        &args(&windows_path(config), &windows_path(run))
+        &args(&windows_path(&config), &windows_path(&policy))
             .each_ref()
             .map(String::as_str),
     );
@@ -174,7 +174,6 @@ fn the_windows_build_drives_a_policy_to_the_linux_lap_time() {
 #[ignore = "needs Wine and the Windows build: ./x test runs it"]
 fn the_windows_live_stack_finishes_the_oval_at_20_hz() {
     let _display = take_display().expect("a DISPLAY: ./x test starts Xvfb and openbox");
-    oval_policy();
     let dir = tempfile::tempdir().unwrap();
     let (_sim, address) = start_sim_command(windows_rtrl(&["sim", "--track", "oval"]));
     focus_sim_window();
@@ -200,7 +199,6 @@ fn the_windows_live_stack_finishes_the_oval_at_20_hz() {
 #[ignore = "needs Wine and the Windows build: ./x test runs it"]
 fn a_missing_window_a_wrong_size_and_a_silent_feed_are_refused_clearly_on_windows() {
     let _display = take_display().expect("a DISPLAY: ./x test starts Xvfb and openbox");
-    oval_policy();
     let dir = tempfile::tempdir().unwrap();
     let refusal = |address: &str| {
         let out = drive_live(dir.path(), address);

@@ -25,29 +25,6 @@ pub fn rtrl_on_cpu(config: &std::path::Path, args: &[&str]) -> Output {
     rtrl(&all)
 }
 
-/// Runs `rtrl --config CONFIG --device cpu ARGS` with an rtrl that can train: this build
-/// when it has libtorch, else the default build that `RTRL_TORCH_BIN` names (`./x test`
-/// sets it when it tests the libtorch-free build).
-pub fn rtrl_that_trains(config: &std::path::Path, args: &[&str]) -> Output {
-    let binary = if cfg!(feature = "torch") {
-        std::path::PathBuf::from(env!("CARGO_BIN_EXE_rtrl"))
-    } else {
-        std::env::var_os("RTRL_TORCH_BIN")
-            .expect(
-                "RTRL_TORCH_BIN: the libtorch-free build's tests train with the default build's \
-                 rtrl (./x test sets it)",
-            )
-            .into()
-    };
-    let config = config.to_str().expect("a UTF-8 path");
-    Command::new(binary)
-        .args(["--config", config, "--device", "cpu"])
-        .args(args)
-        .env_remove("RTRL_CONFIG")
-        .output()
-        .expect("run the training rtrl binary")
-}
-
 /// The config of an SAC policy trained in the synthetic env on the oval until it laps
 /// (small networks; the budget is what this takes with seed 1 on this project's machines),
 /// made to drive the `rtrl sim` window: through the keyboard's full-or-nothing controls, at
@@ -316,9 +293,20 @@ pub fn newest_frame(stream: &mut std::net::TcpStream) -> reward::Telemetry {
     frame
 }
 
+/// The oval policy shipped to be watched: `policies/oval-keys.safetensors`, trained for the sim
+/// window's key presses and frames by `policies/keys.toml` (the recipe of `OVAL_TRAINING`).
+pub fn shipped_oval_policy() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/oval-keys.safetensors")
+}
+
+/// The config `shipped_oval_policy` was trained with: `policies/keys.toml`.
+pub fn shipped_oval_config() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/keys.toml")
+}
+
 /// An SAC policy trained in the synthetic env on the oval until it laps (`OVAL_TRAINING`),
-/// trained once per test binary by an rtrl that can train: the folder, the training config and
-/// the run.
+/// trained once per test binary: the folder, the training config and the run.
+#[cfg(feature = "torch")]
 pub fn oval_policy() -> &'static (tempfile::TempDir, std::path::PathBuf, std::path::PathBuf) {
     type Trained = (tempfile::TempDir, std::path::PathBuf, std::path::PathBuf);
     static POLICY: std::sync::OnceLock<Trained> = std::sync::OnceLock::new();
@@ -327,7 +315,7 @@ pub fn oval_policy() -> &'static (tempfile::TempDir, std::path::PathBuf, std::pa
         let config = dir.path().join("train.toml");
         std::fs::write(&config, OVAL_TRAINING).unwrap();
         let run = dir.path().join("oval");
-        let trained = rtrl_that_trains(
+        let trained = rtrl_on_cpu(
             &config,
             &["train", "--track", "oval", "--out", run.to_str().unwrap()],
         );
