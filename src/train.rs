@@ -131,7 +131,7 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     };
     println!(
         "rtrl train: {} on {} (observation: {space}), {} env steps on {device:?}, run folder {}",
-        config.learner.algorithm.name(),
+        config.learner.describe(),
         config.world_name(),
         config.train.steps,
         dir.display()

@@ -38,7 +38,7 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
     println!(
         "rtrl train --live: {} on the {:?} window (observation: {space}), {} steps at {:.0} Hz \
          on {device:?}, run folder {}",
-        config.learner.algorithm.name(),
+        config.learner.describe(),
         config.live.window_title(),
         config.train.steps,
         1.0 / racing.timing.time_step,

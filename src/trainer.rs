@@ -68,7 +68,7 @@ pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
     println!(
         "rtrl trainer: {} (observation: {space}) on {device:?}, {} samples through the server \
          at {}, run folder {}",
-        config.learner.algorithm.name(),
+        config.learner.describe(),
         config.train.steps,
         remote.server,
         dir.display()

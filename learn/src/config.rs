@@ -98,6 +98,19 @@ pub struct LearnerConfig {
 }
 
 impl LearnerConfig {
+    /// The algorithm, and the critics where they are not its twins: "SAC", "SAC with 10
+    /// critics (a random 2 in each target: REDQ)".
+    pub fn describe(&self) -> String {
+        let name = self.algorithm.name();
+        match (self.critics, self.target_critics) {
+            (2, 2) => name.to_owned(),
+            (n, m) if m < n => {
+                format!("{name} with {n} critics (a random {m} in each target: REDQ)")
+            }
+            (n, _) => format!("{name} with {n} critics"),
+        }
+    }
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         if self.batch_size == 0 || self.hidden.iter().any(|&width| width <= 0) {
             return Err(ConfigError(
@@ -257,4 +270,31 @@ pub struct Architecture {
     pub cnn: CnnShape,
     /// Layer normalisation in the critics' hidden layers.
     pub critic_layer_norm: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_names_its_critics_where_they_are_not_the_twins() {
+        let twins = LearnerConfig::default();
+        assert_eq!(twins.describe(), "SAC");
+        let redq = LearnerConfig {
+            critics: 10,
+            target_critics: 2,
+            ..twins.clone()
+        };
+        assert_eq!(
+            redq.describe(),
+            "SAC with 10 critics (a random 2 in each target: REDQ)"
+        );
+        let ensemble = LearnerConfig {
+            algorithm: Algorithm::Dcac,
+            critics: 4,
+            target_critics: 4,
+            ..twins
+        };
+        assert_eq!(ensemble.describe(), "DCAC with 4 critics");
+    }
 }
