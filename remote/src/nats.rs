@@ -686,10 +686,11 @@ impl Backoff {
         self.next = self.initial;
     }
 
-    /// The wait before reconnection attempt `attempts` (1, 2, …).
+    /// The wait before reconnection attempt `attempts` (1, 2, …): `initial`·2^(attempts − 1), at
+    /// most `max` (past 2²⁰ the doubling stops, long after `max` is reached).
     fn wait(&self, attempts: usize) -> Duration {
-        let doublings = attempts.saturating_sub(1).min(30) as u32;
-        (self.initial * 2u32.pow(doublings.min(20))).min(self.max)
+        let doublings = attempts.saturating_sub(1).min(20) as u32;
+        (self.initial * 2u32.pow(doublings)).min(self.max)
     }
 }
 
@@ -742,6 +743,14 @@ pub fn generate_credentials(hosts: &[String]) -> Result<GeneratedCredentials, Re
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn reconnection_waits_double_from_the_initial_up_to_the_max() {
+        let backoff = Backoff::new(&RemoteConfig::default());
+        let waits = [1, 2, 3, 5, 6, 1000, usize::MAX].map(|attempts| backoff.wait(attempts));
+        let expected = [200, 400, 800, 3200, 5000, 5000, 5000].map(Duration::from_millis);
+        assert_eq!(waits, expected);
+    }
 
     #[test]
     fn plain_text_is_refused_off_loopback() {
