@@ -7,12 +7,13 @@ use std::time::Instant;
 
 use anyhow::Context;
 use env::{Delays, ImageShape, Observation, ObservationSpace};
-use learn::{Algorithm, LearnerConfig, ReplayMemory, Transition, build_learner};
+use learn::{Algorithm, LearnerConfig, PhaseClock, ReplayMemory, Transition, build_learner};
 use policy::{InputShape, Policy, PolicyShape, Weights};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
+use crate::bench_floor::{Product, time_products, update_products};
 use crate::config::Config;
 
 pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
@@ -52,7 +53,7 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
             ..base.clone()
         };
         let (batch, hidden) = (learner_config.batch_size, learner_config.hidden.clone());
-        let mut learner = build_learner(&space, ACTION, learner_config, device)?;
+        let mut learner = build_learner(&space, ACTION, learner_config.clone(), device)?;
         let memory = random_memory(&space, ACTION, config.seed);
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed + 1);
         let samples = 200;
@@ -89,6 +90,29 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
         } else {
             1
         };
+        // The update's matrix products alone (the MLP networks'; the CNN has its convolutions).
+        let floor = space.images.is_none().then(|| {
+            let products = update_products(
+                &learner_config,
+                space.float_len() as i64,
+                ACTION as i64,
+                window as i64,
+            );
+            let gigaflops = products.iter().map(Product::flops).sum::<f64>() / 1e9;
+            let seconds = time_products(&products, device, 20);
+            (1.0 / seconds, products.len(), gigaflops / seconds)
+        });
+        let mut clock = PhaseClock::on(device);
+        let timed = updates.min(200);
+        for _ in 0..timed {
+            clock.restart();
+            learner.update_timed(&memory, &mut rng, &mut clock);
+        }
+        let phases_us: Vec<(&str, f64)> = clock
+            .phases()
+            .iter()
+            .map(|(phase, total)| (*phase, total.as_secs_f64() * 1e6 / timed as f64))
+            .collect();
         if json {
             println!(
                 "{}",
@@ -97,7 +121,12 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
                        "device": format!("{device:?}"), "updates": updates,
                        "updates_per_second": per_second, "sample_us": sample_us,
                        "act_us": act_us, "policy_act_us": policy_act_us,
-                       "memory_bytes_per_step": memory.memory_bytes() / MEMORY_STEPS})
+                       "memory_bytes_per_step": memory.memory_bytes() / MEMORY_STEPS,
+                       "floor_updates_per_second": floor.map(|(per_second, _, _)| per_second),
+                       "floor_gflops": floor.map(|(_, _, gflops)| gflops),
+                       "floor_ratio": floor.map(|(floor, _, _)| floor / per_second),
+                       "phases_us": phases_us.iter().map(|(phase, us)| (phase.to_string(), json!(us)))
+                           .collect::<serde_json::Map<_, _>>()})
             );
         } else {
             println!(
@@ -107,6 +136,19 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
                  (policy); memory {} bytes a step",
                 memory.memory_bytes() / MEMORY_STEPS
             );
+            if let Some((floor, products, gflops)) = floor {
+                println!(
+                    "  its {products} matrix products alone ({gflops:.0} GFLOP/s): {floor:.0} \
+                     updates/s, the update {:.2}× that",
+                    floor / per_second
+                );
+            }
+            let total: f64 = phases_us.iter().map(|(_, us)| us).sum();
+            let breakdown: Vec<String> = phases_us
+                .iter()
+                .map(|(phase, us)| format!("{phase} {us:.0} µs ({:.0} %)", 100.0 * us / total))
+                .collect();
+            println!("  one update, {total:.0} µs: {}", breakdown.join(", "));
         }
     }
     Ok(())

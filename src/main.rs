@@ -2,6 +2,8 @@
 
 mod bench;
 #[cfg(feature = "torch")]
+mod bench_floor;
+#[cfg(feature = "torch")]
 mod bench_learn;
 mod bench_remote;
 mod config;

@@ -12,6 +12,7 @@ use super::learner::{
 };
 use super::memory::{ReplayMemory, Windows};
 use super::model::{ObservationBatch, VCritic};
+use super::phases::PhaseClock;
 use crate::config::{Algorithm, LearnerConfig};
 use env::ObservationSpace;
 use policy::InputShape;
@@ -197,7 +198,12 @@ impl Dcac {
 
     /// One gradient step of the critics, the actor and α, then the targets' Polyak step;
     /// `rng` draws REDQ's target subset.
-    pub fn update_on(&mut self, windows: &Windows, rng: &mut ChaCha8Rng) -> UpdateReport {
+    pub fn update_on(
+        &mut self,
+        windows: &Windows,
+        rng: &mut ChaCha8Rng,
+        clock: &mut PhaseClock,
+    ) -> UpdateReport {
         let alpha = self.nets.entropy.alpha();
         let target = SoftTarget {
             gamma: self.config.gamma,
@@ -206,6 +212,7 @@ impl Dcac {
         };
         let (states, log_probs) = self.resample(windows);
         let n = valid_length(&windows.omega, &windows.alpha, &windows.ends);
+        clock.lap("resampling");
         let nets = &mut self.nets;
         // v̂ (Def. 13) with the minimum of the target critics (REDQ: of a random M of the N),
         // outside the graph.
@@ -219,10 +226,15 @@ impl Dcac {
                 &n,
             )
         });
+        clock.lap("target");
         // J_V = Σ_j ½ E[(V_j(x₀) − v̂)²]   (Huber's loss with `huber_delta`)
         let predictions = nets.critics.iter().map(|v| v.forward(&windows.first));
         let critic_loss = ensemble_loss(predictions, &value_target, self.config.huber_delta);
-        nets.critic_optimizer.backward_step(&critic_loss);
+        clock.lap("critic loss");
+        let gradients = nets.critic_optimizer.gradients(&critic_loss);
+        clock.lap("critic backward");
+        nets.critic_optimizer.step(gradients);
+        clock.lap("critic Adam");
 
         // J_π = −E[v̂] with the live critics: the same n-step sum, its gradient flowing through
         // the resampled actions (their log-probabilities and the buffers of x*ᵢ); the live
@@ -237,10 +249,15 @@ impl Dcac {
                 &n,
             )
             .mean(Kind::Float);
-        nets.actor_optimizer.backward_step(&actor_loss);
+        clock.lap("actor loss");
+        let gradients = nets.actor_optimizer.gradients(&actor_loss);
+        clock.lap("actor backward");
+        nets.actor_optimizer.step(gradients);
+        clock.lap("actor Adam");
         let first_log_prob = log_probs.select(1, 0);
         nets.entropy.update(&first_log_prob);
         nets.polyak(self.config.tau);
+        clock.lap("α and Polyak");
         UpdateReport {
             critic_loss: critic_loss.double_value(&[]),
             actor_loss: actor_loss.double_value(&[]),
@@ -259,10 +276,18 @@ impl Learner for Dcac {
         self.window
     }
 
-    fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport {
+    fn update_timed(
+        &mut self,
+        memory: &ReplayMemory,
+        rng: &mut ChaCha8Rng,
+        clock: &mut PhaseClock,
+    ) -> UpdateReport {
         let windows =
             memory.sample_windows(self.config.batch_size, self.window, rng, self.nets.device);
-        self.update_on(&windows, rng)
+        clock.lap("sampling");
+        let report = self.update_on(&windows, rng, clock);
+        clock.lap("report");
+        report
     }
 
     fn networks(&self) -> &dyn NetworkState {

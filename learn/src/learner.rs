@@ -9,9 +9,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use tch::{Device, Kind, Tensor, nn};
 
-use super::adam::Adam;
+use super::adam::{Adam, share_one_buffer, sorted_variables};
 use super::memory::ReplayMemory;
 use super::model::Actor;
+use super::phases::PhaseClock;
 use crate::checkpoint::StateError;
 use crate::config::{Architecture, LearnerConfig};
 use env::Observation;
@@ -41,7 +42,16 @@ pub trait Learner {
     /// Steps the memory must hold before the first update.
     fn min_memory(&self) -> usize;
     /// One update from a batch it samples from `memory`.
-    fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport;
+    fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport {
+        self.update_timed(memory, rng, &mut PhaseClock::off())
+    }
+    /// [`Learner::update`], its phases timed on `clock`.
+    fn update_timed(
+        &mut self,
+        memory: &ReplayMemory,
+        rng: &mut ChaCha8Rng,
+        clock: &mut PhaseClock,
+    ) -> UpdateReport;
     /// Its actor, critics, targets and α.
     fn networks(&self) -> &dyn NetworkState;
     fn networks_mut(&mut self) -> &mut dyn NetworkState;
@@ -151,6 +161,8 @@ pub struct Networks<C> {
     pub critic_optimizer: Adam,
     target_store: nn::VarStore,
     pub targets: Vec<C>,
+    /// The targets' variables, flat, in the order of the critic optimiser's.
+    target_parameters: Tensor,
     /// M: how many target critics each target takes its minimum over.
     target_critics: usize,
     pub entropy: Entropy,
@@ -183,10 +195,21 @@ impl<C> Networks<C> {
         let targets = ensemble(&target_store);
         target_store.copy(&critic_store)?;
         target_store.freeze();
+        let critic_optimizer = Adam::new(&critic_store, config.learning_rate, config.max_grad_norm);
+        // The targets in one buffer, in the critics' order: θ̄ and θ side by side.
+        let (_, target_variables): (Vec<String>, Vec<Tensor>) =
+            sorted_variables(&target_store, false).into_iter().unzip();
+        let target_parameters = share_one_buffer(&target_variables);
+        assert_eq!(
+            target_parameters.size(),
+            critic_optimizer.parameters().size(),
+            "every critic variable is trained"
+        );
         Ok(Self {
             device,
             actor_optimizer: Adam::new(&actor_store, config.learning_rate, config.max_grad_norm),
-            critic_optimizer: Adam::new(&critic_store, config.learning_rate, config.max_grad_norm),
+            critic_optimizer,
+            target_parameters,
             entropy: Entropy::new(config, action_dim, device),
             actor_store,
             actor,
@@ -224,12 +247,10 @@ impl<C> Networks<C> {
 
     /// θ̄ ← τθ + (1 − τ)θ̄
     pub fn polyak(&mut self, tau: f64) {
-        let live = self.critic_store.variables();
         tch::no_grad(|| {
-            for (name, mut target) in self.target_store.variables() {
-                let source = &live[&name];
-                target.copy_(&(&target * (1.0 - tau) + source * tau));
-            }
+            let _ = self
+                .target_parameters
+                .lerp_(self.critic_optimizer.parameters(), tau);
         });
     }
 

@@ -42,6 +42,8 @@ pub mod memory;
 #[cfg(feature = "torch")]
 pub mod model;
 #[cfg(feature = "torch")]
+pub mod phases;
+#[cfg(feature = "torch")]
 pub mod sac;
 #[cfg(feature = "torch")]
 pub mod torch_check;
@@ -61,6 +63,7 @@ mod torch {
     pub use crate::learning::{Counters, Learning, TrainError, UpdateReports};
     pub use crate::memory::{Batch, ReplayMemory, Transition, Windows};
     pub use crate::model::ObservationBatch;
+    pub use crate::phases::PhaseClock;
     pub use crate::sac::Sac;
     pub use crate::trainer::Trainer;
 }

@@ -10,6 +10,7 @@ use tch::{Device, Kind, Tensor};
 use super::learner::{Learner, NetworkState, Networks, UpdateReport, ensemble_loss, minimum};
 use super::memory::{Batch, ReplayMemory};
 use super::model::{ObservationBatch, QCritic};
+use super::phases::PhaseClock;
 use crate::config::LearnerConfig;
 use policy::InputShape;
 
@@ -50,7 +51,12 @@ impl Sac {
 
     /// One gradient step of the critics, the actor and α, then the targets' Polyak step;
     /// `rng` draws REDQ's target subset.
-    pub fn update_on(&mut self, batch: &Batch, rng: &mut ChaCha8Rng) -> UpdateReport {
+    pub fn update_on(
+        &mut self,
+        batch: &Batch,
+        rng: &mut ChaCha8Rng,
+        clock: &mut PhaseClock,
+    ) -> UpdateReport {
         let nets = &mut self.nets;
         let alpha = nets.entropy.alpha();
         let c = &self.config;
@@ -67,22 +73,32 @@ impl Sac {
             c.reward_scale * &batch.rewards
                 + c.gamma * (1.0 - &batch.terminals) * (next_q - &alpha * next_log_prob)
         });
+        clock.lap("target");
         // J_Q = Σ_j ½ E[(Q_j(s, a) − y)²]   (eq. 5; Huber's loss with `huber_delta`)
         let predictions = nets
             .critics
             .iter()
             .map(|q| q.forward(&batch.observations, &batch.actions));
         let critic_loss = ensemble_loss(predictions, &target, c.huber_delta);
-        nets.critic_optimizer.backward_step(&critic_loss);
+        clock.lap("critic loss");
+        let gradients = nets.critic_optimizer.gradients(&critic_loss);
+        clock.lap("critic backward");
+        nets.critic_optimizer.step(gradients);
+        clock.lap("critic Adam");
 
         // J_π = E[α log π(ã|s) − min_j Q_j(s, ã)], ã ~ π(·|s) reparameterised   (eq. 7;
         // REDQ: the mean of the N critics instead of the minimum)
         let (action, log_prob) = nets.actor.sample(&batch.observations);
         let q = nets.actor_estimate(Self::estimates(&nets.critics, &batch.observations, &action));
         let actor_loss = (&alpha * &log_prob - q).mean(Kind::Float);
-        nets.actor_optimizer.backward_step(&actor_loss);
+        clock.lap("actor loss");
+        let gradients = nets.actor_optimizer.gradients(&actor_loss);
+        clock.lap("actor backward");
+        nets.actor_optimizer.step(gradients);
+        clock.lap("actor Adam");
         nets.entropy.update(&log_prob);
         nets.polyak(c.tau);
+        clock.lap("α and Polyak");
         UpdateReport {
             critic_loss: critic_loss.double_value(&[]),
             actor_loss: actor_loss.double_value(&[]),
@@ -101,9 +117,17 @@ impl Learner for Sac {
         1
     }
 
-    fn update(&mut self, memory: &ReplayMemory, rng: &mut ChaCha8Rng) -> UpdateReport {
+    fn update_timed(
+        &mut self,
+        memory: &ReplayMemory,
+        rng: &mut ChaCha8Rng,
+        clock: &mut PhaseClock,
+    ) -> UpdateReport {
         let batch = memory.sample(self.config.batch_size, rng, self.device());
-        self.update_on(&batch, rng)
+        clock.lap("sampling");
+        let report = self.update_on(&batch, rng, clock);
+        clock.lap("report");
+        report
     }
 
     fn networks(&self) -> &dyn NetworkState {
