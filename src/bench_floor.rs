@@ -117,22 +117,21 @@ pub fn update_products(
         }
         Algorithm::Rtac | Algorithm::Dcac => {
             let v = mlp(observation, &config.hidden, 1, 1);
-            let states = batch * window;
             // Resampling: a*ᵢ ~ π(·|x*ᵢ) for i = 0 … K−1.
             repeat(window as usize, batch, &actor, forward, &mut all);
-            // The target over x*₁ … x*_K.
-            repeat(target_critics, states, &v, forward, &mut all);
+            // The target, bootstrapped from each row's x*ₙ.
+            repeat(target_critics, batch, &v, forward, &mut all);
             // The critics' loss on x₀ and its gradients.
             repeat(critics, batch, &v, forward, &mut all);
             repeat(critics, batch, &v, data_backward, &mut all);
-            // The actor's loss: the live critics over x*₁ … x*_K, their input gradients, and
-            // the actor's K samples (from x*₁ on, their inputs hold resampled actions).
-            repeat(critics, states, &v, forward, &mut all);
+            // The actor's loss: the live critics at x*ₙ, their input gradients, and the
+            // actor's K samples (from x*₁ on, their inputs hold resampled actions).
+            repeat(critics, batch, &v, forward, &mut all);
             let through = Pass::Backward {
                 weights: false,
                 first_input: true,
             };
-            repeat(critics, states, &v, through, &mut all);
+            repeat(critics, batch, &v, through, &mut all);
             repeat(1, batch, &actor, data_backward, &mut all);
             let resampled = Pass::Backward {
                 weights: true,

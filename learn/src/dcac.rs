@@ -51,15 +51,15 @@ impl SoftTarget {
     /// v̂ = Σ_{i<n} γⁱ (s·rᵢ − e·log π(a*ᵢ|x*ᵢ)) + γⁿ (1 − dₙ) min_j V̄_j(x*ₙ).
     ///
     /// `rewards`, `log_probs`, `terminals`: `[B, K]`, for the transitions out of x₀ … x_{K−1}
-    /// (terminal: into a terminal state, no bootstrap). `next_values`: `[B, K]`,
-    /// min_j V̄_j(x*ᵢ) of x₁ … x_K. `n`: `[B]` from [`valid_length`]. Every term past n is
-    /// masked out.
+    /// (terminal: into a terminal state, no bootstrap). `bootstrap`: `[B]`, min_j V̄_j(x*ₙ),
+    /// the value of each row's n-th state. `n`: `[B]` from [`valid_length`]. Every term past n
+    /// is masked out.
     pub fn value(
         &self,
         rewards: &Tensor,
         log_probs: &Tensor,
         terminals: &Tensor,
-        next_values: &Tensor,
+        bootstrap: &Tensor,
         n: &Tensor,
     ) -> Tensor {
         let Self {
@@ -79,9 +79,8 @@ impl SoftTarget {
         let sum =
             (within * discounts.unsqueeze(0) * soft_rewards).sum_dim_intlist(1, false, Kind::Float);
         let last = (n - 1).unsqueeze(1);
-        let bootstrap = next_values.gather(1, &last, false).squeeze_dim(1);
         let done = terminals.gather(1, &last, false).squeeze_dim(1);
-        let gamma_n = Tensor::full_like(&bootstrap, gamma).pow(&n.to_kind(Kind::Float));
+        let gamma_n = Tensor::full_like(bootstrap, gamma).pow(&n.to_kind(Kind::Float));
         sum + gamma_n * (1.0 - done) * bootstrap
     }
 }
@@ -212,17 +211,21 @@ impl Dcac {
         };
         let (states, log_probs) = self.resample(windows);
         let n = valid_length(&windows.omega, &windows.alpha, &windows.ends);
+        // The target bootstraps from x*ₙ alone: the critics evaluate each row's n-th state, not
+        // all K of them.
+        let bootstrap_states = states.at_steps(&(&n - 1));
         clock.lap("resampling");
         let nets = &mut self.nets;
         // v̂ (Def. 13) with the minimum of the target critics (REDQ: of a random M of the N),
         // outside the graph.
         let value_target = tch::no_grad(|| {
-            let next_values = minimum(Self::estimates(nets.target_subset(rng), &states.detach()));
+            let targets = nets.target_subset(rng);
+            let bootstrap = minimum(Self::estimates(targets, &bootstrap_states.detach()));
             target.value(
                 &windows.rewards,
                 &log_probs.detach(),
                 &windows.terminals,
-                &next_values,
+                &bootstrap,
                 &n,
             )
         });
@@ -239,13 +242,13 @@ impl Dcac {
         // J_π = −E[v̂] with the live critics: the same n-step sum, its gradient flowing through
         // the resampled actions (their log-probabilities and the buffers of x*ᵢ); the live
         // critics' minimum (REDQ: their mean).
-        let live_values = nets.actor_estimate(Self::estimates(&nets.critics, &states));
+        let live_bootstrap = nets.actor_estimate(Self::estimates(&nets.critics, &bootstrap_states));
         let actor_loss = -target
             .value(
                 &windows.rewards,
                 &log_probs,
                 &windows.terminals,
-                &live_values,
+                &live_bootstrap,
                 &n,
             )
             .mean(Kind::Float);
@@ -333,9 +336,10 @@ mod tests {
         let rewards = floats(&[[1.0, 2.0, 4.0], [1.0, 2.0, 4.0], [1.0, 2.0, 4.0]]);
         let log_probs = floats(&[[-1.0, -2.0, -3.0], [-1.0, -2.0, -3.0], [-1.0, -2.0, -3.0]]);
         let terminals = floats(&[[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0]]);
-        let next_values = floats(&[[10.0, 20.0, 40.0], [10.0, 20.0, 40.0], [10.0, 20.0, 40.0]]);
+        // The values of x*₁, x*₂, x*₃ are 10, 20, 40: each row's bootstrap is that of its x*ₙ.
+        let bootstrap = Tensor::from_slice(&[10.0f32, 40.0, 20.0]);
         let n = Tensor::from_slice(&[1i64, 3, 2]);
-        let value = target.value(&rewards, &log_probs, &terminals, &next_values, &n);
+        let value = target.value(&rewards, &log_probs, &terminals, &bootstrap, &n);
         let value = Vec::<f32>::try_from(value).unwrap();
         // Soft rewards s·r − e·log π: 2.1, 4.2, 8.3.
         // n = 1: 2.1 + 0.5 · 10 — nothing of steps 2 and 3 leaks in.

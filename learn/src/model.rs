@@ -58,6 +58,25 @@ impl ObservationBatch {
         }
     }
 
+    /// Entry `steps[b]` of row b along dimension 1 of every part: `[B, K, …]` → `[B, …]`.
+    pub fn at_steps(&self, steps: &Tensor) -> Self {
+        let pick = |t: &Tensor| {
+            let size = t.size();
+            let mut index_shape = vec![1i64; size.len()];
+            index_shape[0] = size[0];
+            let mut expanded = size.clone();
+            expanded[1] = 1;
+            let index = steps
+                .view(index_shape.as_slice())
+                .expand(expanded.as_slice(), false);
+            t.gather(1, &index, false).squeeze_dim(1)
+        };
+        Self {
+            floats: pick(&self.floats),
+            images: self.images.as_ref().map(pick),
+        }
+    }
+
     pub fn detach(&self) -> Self {
         Self {
             floats: self.floats.detach(),
@@ -306,5 +325,31 @@ impl VCritic {
         self.out
             .forward(&self.body.forward(observation, None))
             .squeeze_dim(-1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn at_steps_picks_each_rows_own_step_of_the_floats_and_the_images() {
+        // Two rows of K = 3 steps: floats [2, 3, 2], images [2, 3, 1, 1, 1].
+        let floats = Tensor::arange(12, (Kind::Float, Device::Cpu)).view([2, 3, 2]);
+        let images = Tensor::arange(6, (Kind::Uint8, Device::Cpu)).view([2, 3, 1, 1, 1]);
+        let batch = ObservationBatch {
+            floats,
+            images: Some(images),
+        };
+        let picked = batch.at_steps(&Tensor::from_slice(&[2i64, 0]));
+        assert_eq!(picked.floats.size(), [2, 2]);
+        // Row 0, step 2: floats 4, 5; row 1, step 0: floats 6, 7.
+        assert_eq!(
+            Vec::<f32>::try_from(picked.floats.flatten(0, -1)).unwrap(),
+            [4.0, 5.0, 6.0, 7.0]
+        );
+        let images = picked.images.unwrap();
+        assert_eq!(images.size(), [2, 1, 1, 1]);
+        assert_eq!(Vec::<u8>::try_from(images.flatten(0, -1)).unwrap(), [2, 3]);
     }
 }
