@@ -289,7 +289,7 @@ mod tests {
             [1.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0]
         );
         assert_eq!((a.size(), b.size()), (vec![2, 2], vec![3]));
-        tch::no_grad(|| flat.g_mul_scalar_(3.0));
+        let _ = tch::no_grad(|| flat.g_mul_scalar_(3.0));
         assert_eq!(Vec::<f32>::try_from(a.reshape([-1])).unwrap(), [3.0; 4]);
         assert_eq!(Vec::<f32>::try_from(&b).unwrap(), [6.0; 3]);
         // Still leaves with gradients of their own.
