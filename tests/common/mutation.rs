@@ -4,32 +4,48 @@
 //! mutation fuzzer ([`fuzz`]): valid bytes flipped, cut, repeated and spliced, each case
 //! decoded under the counter. Bounded in time (3 s a
 //! decoder unless `RTRL_FUZZ_SECONDS` says otherwise) so it runs in every test run.
-//! A test binary that includes it counts every allocation of its process.
+//! A test binary that includes it counts the allocations of each thread that measures.
 
 // Each test binary that includes it uses part of it.
 #![allow(dead_code)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::cell::Cell;
 use std::time::{Duration, Instant};
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// The system allocator, counting the bytes in use and their peak.
+/// Counts the bytes the measuring thread allocates and frees: the other tests of the binary run
+/// in threads beside it (one builds a 64 MiB colour profile), and their allocations are not the
+/// decoder's.
 struct Counting;
 
-static IN_USE: AtomicUsize = AtomicUsize::new(0);
-static PEAK: AtomicUsize = AtomicUsize::new(0);
+thread_local! {
+    /// Whether this thread is measuring, its bytes in use since it started, and their peak.
+    static MEASURING: Cell<bool> = const { Cell::new(false) };
+    static IN_USE: Cell<isize> = const { Cell::new(0) };
+    static PEAK: Cell<isize> = const { Cell::new(0) };
+}
+
+/// Adds `bytes` (negative: freed) to the measuring thread's count.
+fn count(bytes: isize) {
+    if MEASURING.try_with(Cell::get).unwrap_or(false) {
+        let now = IN_USE.with(|in_use| {
+            in_use.set(in_use.get() + bytes);
+            in_use.get()
+        });
+        PEAK.with(|peak| peak.set(peak.get().max(now)));
+    }
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let now = IN_USE.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
-        PEAK.fetch_max(now, Ordering::Relaxed);
+        count(layout.size() as isize);
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        IN_USE.fetch_sub(layout.size(), Ordering::Relaxed);
+        count(-(layout.size() as isize));
         unsafe { System.dealloc(ptr, layout) }
     }
 }
@@ -80,40 +96,28 @@ fn mutate(bytes: &[u8], rng: &mut ChaCha8Rng) -> Vec<u8> {
 }
 
 /// One measurement at a time: the allocation counter is the process's.
-static ALONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn alone() -> std::sync::MutexGuard<'static, ()> {
-    ALONE
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-
-/// `run`'s result and the most bytes it had allocated at once beyond what was in use before.
+/// Runs `run` on this thread and returns its result with the most bytes it held allocated at
+/// once (this thread's allocations alone).
 pub fn peak_allocation<T>(run: impl FnOnce() -> T) -> (T, usize) {
-    let _alone = alone();
-    measured(run)
-}
-
-fn measured<T>(run: impl FnOnce() -> T) -> (T, usize) {
-    let before = IN_USE.load(Ordering::Relaxed);
-    PEAK.store(before, Ordering::Relaxed);
+    IN_USE.with(|in_use| in_use.set(0));
+    PEAK.with(|peak| peak.set(0));
+    MEASURING.with(|measuring| measuring.set(true));
     let result = run();
-    (result, PEAK.load(Ordering::Relaxed) - before)
+    MEASURING.with(|measuring| measuring.set(false));
+    (result, PEAK.with(Cell::get) as usize)
 }
 
 /// Runs `decode` on mutations of `valid` for the test's time: no panic, and at most `bound`
 /// bytes allocated beyond the input at any moment. The cases tried and how many decoded.
 pub fn fuzz(valid: &[u8], bound: usize, mut decode: impl FnMut(&[u8]) -> bool) -> (usize, usize) {
-    let _alone = ALONE
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner());
     let mut rng = ChaCha8Rng::seed_from_u64(17);
     let deadline = Instant::now() + seconds();
     let (mut cases, mut decoded) = (0, 0);
     while Instant::now() < deadline {
         let input = mutate(valid, &mut rng);
-        let (outcome, peak) =
-            measured(|| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode(&input))));
+        let (outcome, peak) = peak_allocation(|| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode(&input)))
+        });
         match outcome {
             Ok(ok) => decoded += usize::from(ok),
             Err(panic) => {
@@ -121,6 +125,9 @@ pub fn fuzz(valid: &[u8], bound: usize, mut decode: impl FnMut(&[u8]) -> bool) -
                 std::fs::write(std::env::temp_dir().join("rtrl-fuzz-case"), &input).ok();
                 std::panic::resume_unwind(panic);
             }
+        }
+        if peak > bound + 8 * input.len() {
+            std::fs::write(std::env::temp_dir().join("rtrl-fuzz-case"), &input).ok();
         }
         assert!(
             peak <= bound + 8 * input.len(),
@@ -131,4 +138,25 @@ pub fn fuzz(valid: &[u8], bound: usize, mut decode: impl FnMut(&[u8]) -> bool) -
         cases += 1;
     }
     (cases, decoded)
+}
+
+#[test]
+fn another_threads_allocations_do_not_count() {
+    let (started, stop) = (std::sync::Barrier::new(2), std::sync::Barrier::new(2));
+    std::thread::scope(|scope| {
+        scope.spawn(|| {
+            started.wait();
+            let big = vec![1u8; 64 << 20];
+            stop.wait();
+            drop(big);
+        });
+        let (small, peak) = peak_allocation(|| {
+            started.wait();
+            let small = vec![0u8; 1000];
+            stop.wait();
+            small
+        });
+        assert_eq!(small.len(), 1000);
+        assert!((1000..64 << 10).contains(&peak), "{peak} bytes counted");
+    });
 }
