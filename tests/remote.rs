@@ -298,8 +298,12 @@ fn checkpoint_steps(run: &Path) -> u64 {
 fn a_trainer_killed_and_resumed_loses_no_sample_it_had_acknowledged() {
     let _turn = take_turn();
     let dir = tempfile::tempdir().unwrap();
-    // A budget no run reaches: the trainer is stopped by hand.
-    let config = setup(dir.path(), "steps = 1000000\ncheckpoint_every = 1000");
+    // A budget no run reaches: the trainer is stopped by hand. Episodes of at most 200 steps,
+    // so that the worker's 40 take minutes even once the policy laps (1,500 steps a lap).
+    let config = setup(
+        dir.path(),
+        "steps = 1000000\ncheckpoint_every = 1000\n[sim]\nep_max_length = 200",
+    );
     let port = free_port();
     let mut server = start_server(&config, port, &[]);
     let run = dir.path().join("run");
