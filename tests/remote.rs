@@ -28,9 +28,18 @@ fn take_turn() -> std::sync::MutexGuard<'static, ()> {
         .unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-/// Credentials and the config of a small run in `dir`, its `[train]` lines replaced by those
-/// of `train`; the config's path.
+/// Credentials and the config of a small run on the oval in `dir`, its `[train]` lines replaced
+/// by those of `train`; the config's path.
 fn setup(dir: &Path, train: &str) -> String {
+    setup_with_sim(dir, train, "")
+}
+
+/// [`setup`] with `sim` added to the config's `[sim]` table. The oval, because a small run
+/// learns it whatever the timing of four processes: at 8,000 steps on `classic` the trainer's
+/// policy laps or stands at the start from one run to the next (the collapse to stopping that
+/// docs/experiments/stability.md measures), and one such run in CI had the workers' last
+/// episodes return 0.81 against random driving's 0.45.
+fn setup_with_sim(dir: &Path, train: &str, sim: &str) -> String {
     let replaced = |line: &str| {
         let key = line.split('=').next().unwrap().trim();
         train
@@ -52,6 +61,9 @@ fn setup(dir: &Path, train: &str) -> String {
         &config,
         format!(
             "seed = 3
+[sim]
+track = \"oval\"
+{sim}
 [learner]
 hidden = [64, 64]
 batch_size = 64
@@ -195,11 +207,10 @@ fn a_server_a_trainer_and_two_sim_workers_learn_together() {
         let report = worker.wait_for("\"batches_sent\"", Duration::from_secs(1));
         assert!(report.contains("\"unsent_batches\":0"), "{report}");
     }
-    // Returns rise: the first episodes are random driving; the workers' last episodes (the
-    // trainer's weights, sampled) or the trainer's policy drive far better. Either, because at
-    // 8,000 steps the deterministic policy is bimodal across runs of this very test — it laps
-    // (266.7) or stands at the start (0.65) while the workers' last episodes return 2–5 — the
-    // collapse to stopping that docs/experiments/stability.md measures.
+    // Returns rise: the first episodes are random driving (0.45); the workers' last episodes
+    // (the trainer's weights, sampled) or the trainer's policy drive far better. On the oval
+    // the trainer's policy lapped (171.4) in each of three runs, the workers' last episodes
+    // returned 1.9–4.2; either suffices, as a policy can still collapse to stopping.
     let random = mean_return(&episodes[..10]);
     let late = mean_return(&episodes[episodes.len() - 10..]);
     let out = rtrl(&[
@@ -299,10 +310,11 @@ fn a_trainer_killed_and_resumed_loses_no_sample_it_had_acknowledged() {
     let _turn = take_turn();
     let dir = tempfile::tempdir().unwrap();
     // A budget no run reaches: the trainer is stopped by hand. Episodes of at most 200 steps,
-    // so that the worker's 40 take minutes even once the policy laps (1,500 steps a lap).
-    let config = setup(
+    // so that the worker's 40 take minutes even once the policy laps.
+    let config = setup_with_sim(
         dir.path(),
-        "steps = 1000000\ncheckpoint_every = 1000\n[sim]\nep_max_length = 200",
+        "steps = 1000000\ncheckpoint_every = 1000",
+        "ep_max_length = 200",
     );
     let port = free_port();
     let mut server = start_server(&config, port, &[]);
