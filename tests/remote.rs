@@ -34,11 +34,8 @@ fn setup(dir: &Path, train: &str) -> String {
     setup_with_sim(dir, train, "")
 }
 
-/// [`setup`] with `sim` added to the config's `[sim]` table. The oval, because a small run
-/// learns it whatever the timing of four processes: at 8,000 steps on `classic` the trainer's
-/// policy laps or stands at the start from one run to the next (the collapse to stopping that
-/// docs/experiments/stability.md measures), and one such run in CI had the workers' last
-/// episodes return 0.81 against random driving's 0.45.
+/// [`setup`] with `sim` added to the config's `[sim]` table. The oval: the easiest track, so
+/// that a small run's returns rise within the tests' budgets.
 fn setup_with_sim(dir: &Path, train: &str, sim: &str) -> String {
     let replaced = |line: &str| {
         let key = line.split('=').next().unwrap().trim();
@@ -175,7 +172,10 @@ fn mean_return(episodes: &[serde_json::Value]) -> f64 {
 fn a_server_a_trainer_and_two_sim_workers_learn_together() {
     let _turn = take_turn();
     let dir = tempfile::tempdir().unwrap();
-    let config = setup(dir.path(), "");
+    // 16,000 steps: at 8,000 this run was still stuck in 6 of 11 tries (the workers' episodes
+    // drive 7–8 m and stop, returning 0.7–0.9 against random driving's 0.45); at 16,000 the
+    // workers' last 10 episodes returned 35–88 and the trainer's policy 62–171 in 3 of 3.
+    let config = setup(dir.path(), "steps = 16000");
     let port = free_port();
     let mut server = start_server(&config, port, &[]);
     let run = dir.path().join("run");
@@ -208,9 +208,9 @@ fn a_server_a_trainer_and_two_sim_workers_learn_together() {
         assert!(report.contains("\"unsent_batches\":0"), "{report}");
     }
     // Returns rise: the first episodes are random driving (0.45); the workers' last episodes
-    // (the trainer's weights, sampled) or the trainer's policy drive far better. On the oval
-    // the trainer's policy lapped (171.4) in each of three runs, the workers' last episodes
-    // returned 1.9–4.2; either suffices, as a policy can still collapse to stopping.
+    // (the trainer's weights, sampled) or the trainer's policy drive far better. Either
+    // suffices: the latest policy can be stuck (it drives into a wall after the start) where
+    // the sampled episodes are not, and the other way round.
     let random = mean_return(&episodes[..10]);
     let late = mean_return(&episodes[episodes.len() - 10..]);
     let out = rtrl(&[
