@@ -7,12 +7,25 @@ use std::time::Instant;
 use learn::{Algorithm, LearnerConfig};
 use tch::{Device, Kind, Tensor};
 
-/// One product `[m, k] · [k, n]`.
+/// One product `[m, k] · [k, n]`, with the operand libtorch reads transposed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Product {
     pub m: i64,
     pub k: i64,
     pub n: i64,
+    pub transposed: Transposed,
+}
+
+/// Which operand of a product is a transposed view: BLAS kernels run at different speeds on
+/// them, so the floor times each product in the layout the update makes it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Transposed {
+    /// ∂x = g·W.
+    Neither,
+    /// ∂Wᵀ = xᵀ·g (addmm's backward for its second operand).
+    Left,
+    /// x·Wᵀ, W stored `[outputs, inputs]` (addmm in `linear`).
+    Right,
 }
 
 impl Product {
@@ -26,8 +39,8 @@ impl Product {
 enum Pass {
     /// x·Wᵀ for each layer.
     Forward,
-    /// The backward pass: ∂W = gᵀ·x for each layer when `weights`, and ∂x = g·W for each layer
-    /// whose input needs a gradient — all but the first when its input is data.
+    /// The backward pass: ∂Wᵀ = xᵀ·g for each layer when `weights`, and ∂x = g·W for each
+    /// layer whose input needs a gradient — all but the first when its input is data.
     Backward { weights: bool, first_input: bool },
 }
 
@@ -40,6 +53,7 @@ fn repeat(times: usize, rows: i64, layers: &[(i64, i64)], pass: Pass, all: &mut 
                     m: rows,
                     k: inputs,
                     n: outputs,
+                    transposed: Transposed::Right,
                 }),
                 Pass::Backward {
                     weights,
@@ -47,9 +61,10 @@ fn repeat(times: usize, rows: i64, layers: &[(i64, i64)], pass: Pass, all: &mut 
                 } => {
                     if weights {
                         all.push(Product {
-                            m: outputs,
+                            m: inputs,
                             k: rows,
-                            n: inputs,
+                            n: outputs,
+                            transposed: Transposed::Left,
                         });
                     }
                     if index > 0 || first_input {
@@ -57,6 +72,7 @@ fn repeat(times: usize, rows: i64, layers: &[(i64, i64)], pass: Pass, all: &mut 
                             m: rows,
                             k: outputs,
                             n: inputs,
+                            transposed: Transposed::Neither,
                         });
                     }
                 }
@@ -143,17 +159,25 @@ pub fn update_products(
     all
 }
 
-/// Seconds the `products` take, run one after another on `device` (the mean of `rounds`
-/// after a warm-up round).
+/// Seconds the `products` take, run one after another on `device` in their layouts (the mean
+/// of `rounds` after a warm-up round).
 pub fn time_products(products: &[Product], device: Device, rounds: usize) -> f64 {
+    let options = (Kind::Float, device);
     let operands: Vec<(Tensor, Tensor)> = products
         .iter()
-        .map(|p| {
-            let options = (Kind::Float, device);
-            (
+        .map(|p| match p.transposed {
+            Transposed::Neither => (
                 Tensor::randn([p.m, p.k], options),
                 Tensor::randn([p.k, p.n], options),
-            )
+            ),
+            Transposed::Left => (
+                Tensor::randn([p.k, p.m], options).tr(),
+                Tensor::randn([p.k, p.n], options),
+            ),
+            Transposed::Right => (
+                Tensor::randn([p.m, p.k], options),
+                Tensor::randn([p.n, p.k], options).tr(),
+            ),
         })
         .collect();
     let round = || {
@@ -189,9 +213,15 @@ mod tests {
             Product {
                 m: 256,
                 k: 83,
-                n: 256
+                n: 256,
+                transposed: Transposed::Right,
             }
         );
+        let made_as = |layout| all.iter().filter(|p| p.transposed == layout).count();
+        // 26 forward products, 10 weight gradients, 13 input gradients.
+        assert_eq!(made_as(Transposed::Right), 10 + 6 + 4 + 6);
+        assert_eq!(made_as(Transposed::Left), 6 + 4);
+        assert_eq!(made_as(Transposed::Neither), 4 + 6 + 3);
         let megaflops = all.iter().map(Product::flops).sum::<f64>() / 1e6;
         assert!((megaflops - 686.9).abs() < 0.1, "{megaflops} MFLOP");
     }
