@@ -84,6 +84,25 @@ fn a_crash_and_stall_ends_the_episode_for_lack_of_progress() {
     assert!((70..120).contains(&step), "ended at step {step}");
 }
 
+#[test]
+fn a_step_without_progress_costs_the_penalty_and_one_with_progress_does_not() {
+    let path = ReferencePath::resample(&[[0.0, 0.0, 0.0], [100.0, 0.0, 0.0]], 0.1, "line").unwrap();
+    let config = RewardConfig {
+        no_progress_penalty: 0.25,
+        ..RewardConfig::default()
+    };
+    let mut reward = ProgressReward::new(&path, config);
+    let standing = reward.step([0.0, 0.0, 0.0], false);
+    assert_eq!((standing.progress, standing.penalty), (0.0, 0.25));
+    assert_eq!(standing.total, -0.25);
+    let moving = reward.step([1.0, 0.0, 0.0], false);
+    assert!((moving.progress - 0.1).abs() < 1e-9, "{moving:?}");
+    assert_eq!((moving.penalty, moving.total), (0.0, moving.progress));
+    // The reference's rule: standing costs nothing.
+    let mut reference = ProgressReward::new(&path, RewardConfig::default());
+    assert_eq!(reference.step([0.0, 0.0, 0.0], false).total, 0.0);
+}
+
 /// A straight along +x with a detour of `depth` metres: at x = 0 the path goes `depth` north,
 /// 5 m east and back south, then on east.
 fn detour(depth: f64) -> ReferencePath {

@@ -23,6 +23,11 @@ pub struct RewardConfig {
     pub max_no_progress_steps: u64,
     /// Added when the car reaches the finish.
     pub finish_bonus: f64,
+    /// Taken from the reward of every step without progress, grace steps included. The
+    /// reference's rule is 0: standing still then costs nothing but the discount, and the count
+    /// that ends a stalled episode is not in the observation, so a critic can barely tell
+    /// standing at the start from driving off (docs/experiments/stability.md).
+    pub no_progress_penalty: f64,
     /// Further than this from every searched point (metres), the car has strayed: the episode
     /// ends.
     pub stray_distance: f64,
@@ -38,6 +43,7 @@ impl Default for RewardConfig {
             grace_steps: 70,
             max_no_progress_steps: 10,
             finish_bonus: 100.0,
+            no_progress_penalty: 0.0,
             stray_distance: 150.0,
         }
     }
@@ -59,6 +65,9 @@ pub struct RewardBreakdown {
     pub progress: f64,
     /// The finish bonus, on the step that finishes.
     pub finish: f64,
+    /// The no-progress penalty, on a step without progress.
+    pub penalty: f64,
+    /// progress + finish − penalty.
     pub total: f64,
     /// Index of the path point the car is at now.
     pub index: usize,
@@ -127,7 +136,9 @@ impl ProgressReward {
         }
         let progress = (best - self.index) as f64 / config.points_per_unit;
         let mut end = None;
+        let mut penalty = 0.0;
         if best == self.index {
+            penalty = config.no_progress_penalty;
             // No progress: look back a little, so the index follows a car that reverses.
             let low = self.index.saturating_sub(config.look_back);
             let (mut back, mut back_distance) = (self.index, f64::INFINITY);
@@ -159,7 +170,8 @@ impl ProgressReward {
         RewardBreakdown {
             progress,
             finish,
-            total: progress + finish,
+            penalty,
+            total: progress + finish - penalty,
             index: self.index,
             distance: best_distance,
             no_progress_steps: self.no_progress_steps,
