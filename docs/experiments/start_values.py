@@ -2,7 +2,9 @@
 """What a SAC run's critics think of the start of an episode, against what happened: for the
 first observation of each of the last episodes in the replay memory, the twin critics' Q for the
 actor's mode tanh(μ), for its samples, for full gas, for idling and for braking, beside the
-discounted return the episode actually earned (reward scale and γ from the run's config).
+discounted return the episode actually earned (reward scale and γ from the run's config); then,
+along the last of them, every 5th step: the mode, and Q for it, for it steering straight and
+for it steering the other way, beside the return earned from there.
 Reads checkpoint/learner.safetensors and checkpoint/memory.safetensors of MLP runs (no layer
 norm) whose memory has not wrapped round.
 
@@ -98,6 +100,20 @@ def main():
             mode_text = ", ".join(f"{x:.2f}" for x in mode[0].tolist())
             print(f"| {start} | {end - start + 1} | {earned:.1f} | {float(q(s, mode)):.1f} | {mode_text} "
                   f"| {float(q(s, samples).mean()):.1f} | {full:.1f} | {idle:.1f} | {brake:.1f} |")
+        print(f"\nalong the episode from step {start} (speed is the observation's first float):")
+        print("| step | speed | mode (gas, brake, steer) | Q(mode) | Q(steer 0) | Q(steer −mode) | return earned from here |")
+        print("|---|---|---|---|---|---|---|")
+        for t in range(start, end + 1, 5):
+            s = observations[t : t + 1]
+            mode = torch.tanh(actor_head(actor_body(s)))
+            straight, opposite = mode.clone(), mode.clone()
+            straight[0, 2], opposite[0, 2] = 0.0, -mode[0, 2]
+            values = q(s, torch.cat([mode, straight, opposite])).tolist()
+            discounts = gamma ** torch.arange(end - t + 1, dtype=torch.float32)
+            earned = float((scale * rewards[t : end + 1] * discounts).sum())
+            mode_text = ", ".join(f"{x:.2f}" for x in mode[0].tolist())
+            print(f"| {t - start} | {float(s[0, 0]):.3f} | {mode_text} | {values[0]:.1f} | {values[1]:.1f} "
+                  f"| {values[2]:.1f} | {earned:.1f} |")
 
 
 if __name__ == "__main__":
