@@ -23,10 +23,9 @@ pub struct RewardConfig {
     pub max_no_progress_steps: u64,
     /// Added when the car reaches the finish.
     pub finish_bonus: f64,
-    /// Taken from the reward of every step without progress, grace steps included. The
-    /// reference's rule is 0: standing still then costs nothing but the discount, and the count
-    /// that ends a stalled episode is not in the observation, so a critic can barely tell
-    /// standing at the start from driving off (docs/experiments/stability.md).
+    /// Taken from the reward of every step without progress, grace steps included; 0 is the
+    /// reference's rule. Measured against runs stuck at the start, it does not unstick them
+    /// (docs/experiments/stopping.md).
     pub no_progress_penalty: f64,
     /// Further than this from every searched point (metres), the car has strayed: the episode
     /// ends.
