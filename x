@@ -81,6 +81,10 @@ LIBTORCH = "$torch"
 LIBTORCH_CXX11_ABI = "$abi"
 # The venv's Python (with tensorboard): the tests that read event files back run it.
 RTRL_PYTHON = "$VENV/bin/python"
+# The Python package's extension (python/): built against this Python, as an extension
+# module (libpython is the importer's, never linked), by cargo as by maturin.
+PYO3_PYTHON = "$VENV/bin/python"
+PYO3_BUILD_EXTENSION_MODULE = "1"
 TOML
 )
   [ -f .cargo/config.toml ] && [ "$(cat .cargo/config.toml)" = "$wanted" ] && return
@@ -120,6 +124,39 @@ ensure_display() {
   local wm=$!
   trap "kill $wm $xvfb 2>/dev/null || true" EXIT
   say "started Xvfb (pid $xvfb) and openbox (pid $wm) on $DISPLAY"
+}
+
+# The Python package (python/, docs/python.md): its abi3 wheel built by maturin (in release,
+# stripped) and installed with Gymnasium, pytest and Stable-Baselines3 into the torch venv.
+PYTHON_PACKAGES=(maturin==1.16.0 gymnasium==1.4.0 pytest==9.2.0 stable-baselines3==2.9.2)
+# The example's budget in the tests: 3 of 4 seeds lap the oval by then (the fourth: 24 against
+# random actions' 0.6), in about 35 s on one core.
+SB3_CHECK_STEPS=6000
+
+setup_python_packages() {
+  "$VENV/bin/python" -c 'import maturin, gymnasium, pytest, stable_baselines3' 2>/dev/null && return
+  say "installing ${PYTHON_PACKAGES[*]} into $VENV (once; about 10 s)"
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check "${PYTHON_PACKAGES[@]}"
+}
+
+build_python() {
+  setup_python_packages
+  rm -rf target/wheels
+  "$VENV/bin/python" -m maturin build --release --strip -m python/Cargo.toml \
+    -i "$VENV/bin/python" --out target/wheels --auditwheel skip
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check --force-reinstall --no-deps \
+    target/wheels/rtrl-*.whl
+  say "installed $(basename target/wheels/rtrl-*.whl) into $VENV (its python: $VENV/bin/python)"
+}
+
+# The package's tests (python/tests) with the rtrl binary of this checkout for the sim window,
+# and the Stable-Baselines3 example with a small budget. Nothing may be skipped.
+test_python() {
+  say "the Python package (pytest python/tests, examples/sb3_sac_oval.py --check)"
+  build_python
+  cargo build --bin rtrl
+  RTRL_BIN="$PWD/target/debug/rtrl" RTRL_NO_SKIP=1 "$VENV/bin/python" -m pytest -q python/tests "$@"
+  "$VENV/bin/python" examples/sb3_sac_oval.py --steps "$SB3_CHECK_STEPS" --check
 }
 
 # The libtorch-free build, what the gaming PC runs: its tree holds no tch, and the tests of what
@@ -214,8 +251,11 @@ case "${1:-help}" in
     # tests with two threads each make libtorch's threads wait on each other.
     export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
     cargo test --workspace "$@"
+    test_python
     test_play_build "$@"
     test_windows ;;
+  python) shift; setup; build_python ;;
+  python-test) shift; setup; ensure_display; test_python "$@" ;;
   test-windows) shift; setup; ensure_display; test_windows "$@" ;;
   build-windows) build_windows ;;
   dist)
@@ -232,6 +272,9 @@ case "${1:-help}" in
 ./x test ...   set up, start Xvfb + openbox when no display is set, run \`cargo test --workspace ...\`,
                then the libtorch-free build's tests (\`--no-default-features\`), then the
                Windows program's under Wine (tests/wine.rs)
+./x python     set up, then build the Python package's wheel and install it (with gymnasium)
+               into the torch venv: \`import rtrl\` with $VENV/bin/python
+./x python-test    set up, then build and test the Python package (pytest, the SB3 example)
 ./x test-windows   set up, then only the Windows program's tests under Wine
 ./x build-windows  build target/x86_64-pc-windows-gnu/release/rtrl.exe (no libtorch)
 ./x dist windows   write dist/rtrl-windows-x86_64.zip: rtrl.exe, the OpenPlanet plugin, a quick start
