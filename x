@@ -126,8 +126,8 @@ ensure_display() {
   say "started Xvfb (pid $xvfb) and openbox (pid $wm) on $DISPLAY"
 }
 
-# The Python package (python/, docs/python.md): its abi3 wheel built by maturin (in release,
-# stripped) and installed with Gymnasium, pytest and Stable-Baselines3 into the torch venv.
+# The Python package (python/, docs/python.md): its abi3 wheel built by maturin (`./x python`:
+# release, stripped) and installed with Gymnasium, pytest and Stable-Baselines3 into the torch venv.
 PYTHON_PACKAGES=(maturin==1.16.0 gymnasium==1.4.0 pytest==9.2.0 stable-baselines3==2.9.2)
 # The example's budget in the tests: 3 of 4 seeds lap the oval by then (the fourth: 24 against
 # random actions' 0.6), in about 35 s on one core.
@@ -139,18 +139,21 @@ setup_python_packages() {
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check "${PYTHON_PACKAGES[@]}"
 }
 
+# "$@": maturin's profile flags (none: the dev profile, whose dependencies the tests built
+# already).
 build_python() {
   setup_python_packages
   rm -rf target/wheels
-  "$VENV/bin/python" -m maturin build --release --strip -m python/Cargo.toml \
+  "$VENV/bin/python" -m maturin build "$@" -m python/Cargo.toml \
     -i "$VENV/bin/python" --out target/wheels --auditwheel skip
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check --force-reinstall --no-deps \
     target/wheels/rtrl-*.whl
   say "installed $(basename target/wheels/rtrl-*.whl) into $VENV (its python: $VENV/bin/python)"
 }
 
-# The package's tests (python/tests) with the rtrl binary of this checkout for the sim window,
-# and the Stable-Baselines3 example with a small budget. Nothing may be skipped.
+# The package's tests (python/tests) on its dev-profile wheel, with the rtrl binary of this
+# checkout for the sim window, and the Stable-Baselines3 example with a small budget. Nothing
+# may be skipped.
 test_python() {
   say "the Python package (pytest python/tests, examples/sb3_sac_oval.py --check)"
   build_python
@@ -254,7 +257,7 @@ case "${1:-help}" in
     test_python
     test_play_build "$@"
     test_windows ;;
-  python) shift; setup; build_python ;;
+  python) shift; setup; build_python --release --strip ;;
   python-test) shift; setup; ensure_display; test_python "$@" ;;
   test-windows) shift; setup; ensure_display; test_windows "$@" ;;
   build-windows) build_windows ;;

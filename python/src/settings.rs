@@ -69,7 +69,7 @@ impl EnvSettings {
         Ok(())
     }
 
-    /// What the racing envs share.
+    /// What the racing envs share (as rtrl's `Config::racing`).
     pub fn racing(&self) -> RacingSettings {
         RacingSettings {
             pipeline: self.pipeline,
