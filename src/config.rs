@@ -287,6 +287,10 @@ mod tests {
             ),
             ("[remote]\nbatch_seconds = 1e300", "batch_seconds = 1e300"),
             ("[remote]\nbackoff_max = inf", "backoff_max = inf,"),
+            (
+                "[train]\nexploration_correlation = 1.0",
+                "exploration_correlation = 1 must lie in [0, 1)",
+            ),
         ] {
             let err = Config::parse(toml).expect_err(toml);
             assert!(format!("{err:#}").contains(reason), "{toml}: {err:#}");

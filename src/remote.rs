@@ -285,6 +285,7 @@ pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {
         max_rate: args.max_rate,
         episodes: args.episodes,
         verify_samples: args.verify_samples || cfg!(debug_assertions),
+        exploration_correlation: config.train.exploration_correlation,
     };
     let stop = crate::stop::stop_flag()?;
     println!(

@@ -72,6 +72,7 @@ pub fn train_live(config: Config, dir: &Path, resume: bool) -> anyhow::Result<()
         max_rate: None,
         episodes: None,
         verify_samples: cfg!(debug_assertions),
+        exploration_correlation: config.train.exploration_correlation,
     };
     let driven = worker::run(&mut env, &settings, worker_link, stop, |event| {
         if let WorkerEvent::Dropped { steps, total } = event {

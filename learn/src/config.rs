@@ -191,6 +191,10 @@ pub struct TrainConfig {
     pub start_steps: usize,
     /// Gradient updates per environment step once training has started.
     pub updates_per_step: f64,
+    /// Correlation ρ from one step to the next of the exploring policy's noise ε in
+    /// a = tanh(μ + σε), in [0, 1): ε_t = ρ ε_{t−1} + √(1 − ρ²) z_t (each ε_t still standard
+    /// normal). 0 draws ε anew every step, as SAC does.
+    pub exploration_correlation: f64,
     /// Transitions the replay memory keeps.
     pub memory_size: usize,
     /// Env steps between evaluations (taken at the next episode end).
@@ -225,6 +229,12 @@ impl TrainConfig {
                 self.updates_per_step
             )));
         }
+        if !(0.0..1.0).contains(&self.exploration_correlation) {
+            return Err(ConfigError(format!(
+                "[train] exploration_correlation = {} must lie in [0, 1)",
+                self.exploration_correlation
+            )));
+        }
         if self.eval_every == 0 || self.checkpoint_every == 0 {
             return Err(ConfigError(
                 "[train] eval_every and checkpoint_every must be positive".into(),
@@ -249,6 +259,7 @@ impl Default for TrainConfig {
             steps: 60_000,
             start_steps: 5_000,
             updates_per_step: 1.0,
+            exploration_correlation: 0.0,
             memory_size: 1_000_000,
             eval_every: 5_000,
             eval_episodes: 5,

@@ -60,6 +60,10 @@ pub trait Learner {
     fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32> {
         self.networks().act(observation, deterministic)
     }
+    /// tanh(μ + σε) for a given standard-normal ε: exploring with noise correlated in time.
+    fn act_with_noise(&self, observation: &Observation, noise: &[f32]) -> Vec<f32> {
+        self.networks().act_with_noise(observation, noise)
+    }
     /// Every network, target, α and optimiser moment, named: what a checkpoint saves.
     fn state(&self) -> Vec<(String, Tensor)> {
         self.networks().state()
@@ -77,6 +81,7 @@ pub trait Learner {
 /// What every learner's [`Networks`] offer, whatever their critics.
 pub trait NetworkState {
     fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32>;
+    fn act_with_noise(&self, observation: &Observation, noise: &[f32]) -> Vec<f32>;
     fn state(&self) -> Vec<(String, Tensor)>;
     fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), StateError>;
     fn policy_state(&self) -> Vec<(String, Tensor)>;
@@ -275,6 +280,10 @@ impl<C> Networks<C> {
 impl<C> NetworkState for Networks<C> {
     fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32> {
         self.actor.act(observation, deterministic, self.device)
+    }
+
+    fn act_with_noise(&self, observation: &Observation, noise: &[f32]) -> Vec<f32> {
+        self.actor.act_with_noise(observation, noise, self.device)
     }
 
     fn state(&self) -> Vec<(String, Tensor)> {

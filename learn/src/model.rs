@@ -267,14 +267,39 @@ impl Actor {
 
     /// The action for one observation, sampled or the mode.
     pub fn act(&self, observation: &Observation, deterministic: bool, device: Device) -> Vec<f32> {
+        self.one_action(observation, device, |input| {
+            if deterministic {
+                self.deterministic(input)
+            } else {
+                self.sample(input).0
+            }
+        })
+    }
+
+    /// tanh(μ + σε) for one observation and a given standard-normal ε (exploration noise
+    /// correlated in time, `[train] exploration_correlation`).
+    pub fn act_with_noise(
+        &self,
+        observation: &Observation,
+        noise: &[f32],
+        device: Device,
+    ) -> Vec<f32> {
+        self.one_action(observation, device, |input| {
+            let (mean, log_std) = self.gaussian(input);
+            let noise = Tensor::from_slice(noise).to_device(device).unsqueeze(0);
+            (mean + log_std.exp() * noise).tanh()
+        })
+    }
+
+    fn one_action(
+        &self,
+        observation: &Observation,
+        device: Device,
+        action: impl FnOnce(&ObservationBatch) -> Tensor,
+    ) -> Vec<f32> {
         tch::no_grad(|| {
             let input = ObservationBatch::one(observation, &self.input, device);
-            let action = if deterministic {
-                self.deterministic(&input)
-            } else {
-                self.sample(&input).0
-            };
-            Vec::<f32>::try_from(action.squeeze_dim(0).to_device(Device::Cpu))
+            Vec::<f32>::try_from(action(&input).squeeze_dim(0).to_device(Device::Cpu))
                 .expect("a float action vector")
         })
     }
@@ -351,5 +376,33 @@ mod tests {
         let images = picked.images.unwrap();
         assert_eq!(images.size(), [2, 1, 1, 1]);
         assert_eq!(Vec::<u8>::try_from(images.flatten(0, -1)).unwrap(), [2, 3]);
+    }
+
+    /// a = tanh(μ + σε) with the ε given: zero noise is the mode, and a noise of +1 and −1
+    /// lands on either side of it by the same pre-squash distance σ.
+    #[test]
+    fn acting_with_given_noise_is_the_mode_moved_by_sigma_times_the_noise() {
+        let store = nn::VarStore::new(Device::Cpu);
+        let architecture = crate::LearnerConfig::default().architecture(InputShape::floats(5));
+        let actor = Actor::new(&store.root(), &architecture, 3);
+        let observation = Observation {
+            floats: vec![0.3, -0.2, 0.5, 0.1, -0.4],
+            images: None,
+        };
+        let mode = actor.act(&observation, true, Device::Cpu);
+        assert_eq!(
+            actor.act_with_noise(&observation, &[0.0; 3], Device::Cpu),
+            mode
+        );
+        let up = actor.act_with_noise(&observation, &[1.0; 3], Device::Cpu);
+        let down = actor.act_with_noise(&observation, &[-1.0; 3], Device::Cpu);
+        for k in 0..3 {
+            let centre = mode[k].atanh();
+            let (above, below) = (up[k].atanh() - centre, centre - down[k].atanh());
+            assert!(
+                above > 0.0 && (above - below).abs() < 1e-3,
+                "{k}: {above} {below}"
+            );
+        }
     }
 }

@@ -13,6 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use env::{Env, EnvError, episode_seed};
+use policy::CorrelatedNoise;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -27,6 +28,8 @@ use crate::run_folder::{POLICY_FILE, TrainEvent};
 /// Seeds of evaluation episodes start here, above every training episode's
 /// ([`episode_seed`]).
 const EVAL_SEED: u64 = env::EPISODE_SEEDS;
+/// Mixed into an episode's seed for the stream of its correlated exploration noise.
+const EXPLORATION_STREAM: u64 = 0x6e6f_6973_6500_0000;
 
 /// Training in one process: a [`Learning`] fed by an env, evaluated on a second one.
 pub struct Trainer<E: Env> {
@@ -155,6 +158,12 @@ impl<E: Env> Trainer<E> {
         tch::manual_seed(seed as i64);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let action_dim = self.env.action_space().dim;
+        // Correlated exploration draws from its own stream: the updates' draws stay as they are.
+        let correlation = learning.config.exploration_correlation;
+        let mut noise = (correlation > 0.0).then(|| {
+            let rng = ChaCha8Rng::seed_from_u64(seed ^ EXPLORATION_STREAM);
+            (CorrelatedNoise::new(action_dim, correlation), rng)
+        });
         let (mut observation, _) = self.env.reset(Some(seed))?;
         let mut report = EpisodeReport {
             episode,
@@ -166,6 +175,10 @@ impl<E: Env> Trainer<E> {
                 (0..action_dim)
                     .map(|_| rng.random_range(-1.0..=1.0))
                     .collect()
+            } else if let Some((noise, rng)) = &mut noise {
+                learning
+                    .learner
+                    .act_with_noise(&observation, noise.next(rng))
             } else {
                 learning.learner.act(&observation, false)
             };

@@ -7,6 +7,7 @@ use env::Observation;
 use rand::{Rng, RngExt};
 
 use crate::layers::{Conv2d, Dense, relu};
+use crate::noise::standard_normal;
 use crate::shape::{CNN_STRIDE, LOG_STD_MAX, LOG_STD_MIN, PolicyShape, ShapeError};
 
 /// One named tensor: its shape and row-major values.
@@ -277,11 +278,4 @@ impl Policy {
         x.extend_from_slice(&observation.floats);
         x
     }
-}
-
-/// A standard-normal draw (Box–Muller): √(−2 ln u₁) · cos(2π u₂).
-fn standard_normal(rng: &mut impl Rng) -> f32 {
-    let u1: f64 = 1.0 - rng.random::<f64>();
-    let u2: f64 = rng.random();
-    ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
 }

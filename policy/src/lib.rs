@@ -21,10 +21,12 @@
 mod actor;
 mod file;
 mod layers;
+mod noise;
 mod shape;
 
 pub use actor::{Policy, Weights, untrained_weights};
 pub use file::{PolicyFile, TensorFileError};
+pub use noise::CorrelatedNoise;
 pub use shape::{
     CNN_STRIDE, CnnShape, InputShape, LOG_STD_MAX, LOG_STD_MIN, POLICY_KEY, PolicyShape, ShapeError,
 };

@@ -23,7 +23,7 @@ use super::proto::{EpisodeSummary, SampleBatch, Weights};
 use super::samples::{OwnedStep, SampleDecoder, SampleEncoder};
 use super::{RemoteConfig, RemoteError, Swap, weights};
 use env::{Env, ObservationSpace};
-use policy::{InputShape, Policy};
+use policy::{CorrelatedNoise, InputShape, Policy};
 
 /// What a worker needs besides its env.
 #[derive(Clone, Debug)]
@@ -39,6 +39,9 @@ pub struct WorkerSettings {
     pub episodes: Option<u64>,
     /// Decodes every batch again and compares it with its transitions before sending.
     pub verify_samples: bool,
+    /// Step-to-step correlation of the exploring policy's noise (`[train]
+    /// exploration_correlation`; 0: drawn anew every step).
+    pub exploration_correlation: f64,
 }
 
 /// What the worker tells its caller, on the env loop's thread.
@@ -203,6 +206,8 @@ pub fn run<E: Env>(
         .then(|| SampleDecoder::new(InputShape::from(&space), action_dim));
     let mut encoder = SampleEncoder::new(&settings.name, space.images, settings.verify_samples);
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
+    let mut noise = (settings.exploration_correlation > 0.0)
+        .then(|| CorrelatedNoise::new(action_dim, settings.exploration_correlation));
     let mut report = WorkerReport::default();
     let mut policy: Option<(u64, Box<Policy>)> = None;
     let mut arrived: Option<(u64, u64, Box<Policy>)> = None;
@@ -264,6 +269,9 @@ pub fn run<E: Env>(
         let episode = report.episodes;
         let (mut observation, _) = env.reset(Some(worker_reset_seed(settings.seed, episode)))?;
         encoder.start(&observation)?;
+        if let Some(noise) = &mut noise {
+            noise.reset();
+        }
         let mut summary = EpisodeSummary {
             episode,
             policy_version: policy.as_ref().map_or(0, |(v, _)| *v),
@@ -274,9 +282,12 @@ pub fn run<E: Env>(
             if settings.config.swap == Swap::Immediate {
                 swap(&mut policy, &mut arrived, &mut report, &mut on_event);
             }
-            let action = match &policy {
-                Some((_, policy)) => policy.sample(&observation, &mut rng),
-                None => (0..action_dim)
+            let action = match (&policy, &mut noise) {
+                (Some((_, policy)), Some(noise)) => {
+                    policy.act_with_noise(&observation, noise.next(&mut rng))
+                }
+                (Some((_, policy)), None) => policy.sample(&observation, &mut rng),
+                (None, _) => (0..action_dim)
                     .map(|_| rng.random_range(-1.0..=1.0))
                     .collect(),
             };

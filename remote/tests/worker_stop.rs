@@ -65,6 +65,7 @@ fn a_stopped_worker_lets_go_of_the_controls_before_it_drains_its_buffer() {
         max_rate: None,
         episodes: None,
         verify_samples: false,
+        exploration_correlation: 0.0,
     };
     let stop = AtomicBool::new(false);
     let mut env = PausedWhen {
