@@ -4,6 +4,7 @@ wrapper's info, settings and errors, observations without copies, the GIL releas
 from __future__ import annotations
 
 import threading
+import time
 
 import gymnasium
 import numpy as np
@@ -159,22 +160,18 @@ def test_observations_are_handed_over_without_a_copy():
 
 def test_the_gil_is_released_while_the_env_steps():
     env = rtrl.make("sim-classic-lidar")
-    inside = threading.Event()
-    done = threading.Event()
-    counted = []
+    finished = []
 
-    def count():
-        inside.wait()
-        n = 0
-        while not done.is_set():
-            n += 1
-        counted.append(n)
+    def step_in_rust():
+        env.time_random_steps(100_000)  # seconds, all inside one call
+        finished.append(time.monotonic())
 
-    counter = threading.Thread(target=count)
-    counter.start()
-    inside.set()
-    # Seconds of stepping in Rust: a GIL held throughout would stop the counter.
-    env.time_random_steps(100_000)
-    done.set()
-    counter.join()
-    assert counted[0] > 10_000, counted
+    stepping = threading.Thread(target=step_in_rust)
+    stepping.start()
+    time.sleep(0.2)  # the thread is inside Rust by now
+    # Python work longer than the interpreter's 5 ms switch interval: were the GIL held, it
+    # could run only after the call returned, and the thread would note its end first.
+    sum(1 for _ in range(500_000))
+    worked = time.monotonic()
+    stepping.join()
+    assert worked < finished[0], "the main thread ran Python while the env stepped"
