@@ -152,13 +152,16 @@ build_python() {
 }
 
 # The package's tests (python/tests) on its dev-profile wheel, with the rtrl binary of this
-# checkout for the sim window, and the Stable-Baselines3 example with a small budget. Nothing
-# may be skipped.
+# checkout for the sim window (RTRL_BIN where the caller has just built one, as `./x test`'s
+# cargo test has), and the Stable-Baselines3 example with a small budget. Nothing may be skipped.
 test_python() {
   say "the Python package (pytest python/tests, examples/sb3_sac_oval.py --check)"
   build_python
-  cargo build --bin rtrl
-  RTRL_BIN="$PWD/target/debug/rtrl" RTRL_NO_SKIP=1 "$VENV/bin/python" -m pytest -q python/tests "$@"
+  if [ -z "${RTRL_BIN:-}" ]; then
+    cargo build --bin rtrl
+    RTRL_BIN="$PWD/target/debug/rtrl"
+  fi
+  RTRL_BIN="$RTRL_BIN" RTRL_NO_SKIP=1 "$VENV/bin/python" -m pytest -q python/tests "$@"
   "$VENV/bin/python" examples/sb3_sac_oval.py --steps "$SB3_CHECK_STEPS" --check
 }
 
@@ -254,7 +257,8 @@ case "${1:-help}" in
     # tests with two threads each make libtorch's threads wait on each other.
     export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
     cargo test --workspace "$@"
-    test_python
+    # The rtrl that cargo test just built for the CLI and live tests.
+    RTRL_BIN="$PWD/target/debug/rtrl" test_python
     test_play_build "$@"
     test_windows ;;
   python) shift; setup; build_python --release --strip ;;

@@ -61,7 +61,11 @@ impl std::str::FromStr for Algorithm {
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
     pub algorithm: Algorithm,
+    /// Adam's step size for the critics, and for the actor unless `actor_learning_rate`.
     pub learning_rate: f64,
+    /// The actor's step size where it should differ (two time scales: an actor slower than
+    /// its critics follows their average instead of each update's error).
+    pub actor_learning_rate: Option<f64>,
     /// Discount γ.
     pub gamma: f64,
     /// Polyak rate τ of the target critics.
@@ -124,9 +128,13 @@ impl LearnerConfig {
             )));
         }
         let not_positive = |value: Option<f64>| value.is_some_and(|v| v.is_nan() || v <= 0.0);
-        if not_positive(self.max_grad_norm) || not_positive(self.huber_delta) {
+        if not_positive(self.max_grad_norm)
+            || not_positive(self.huber_delta)
+            || not_positive(self.actor_learning_rate)
+        {
             return Err(ConfigError(
-                "[learner] max_grad_norm and huber_delta must be positive".into(),
+                "[learner] max_grad_norm, huber_delta and actor_learning_rate must be positive"
+                    .into(),
             ));
         }
         if !(1..=self.critics).contains(&self.target_critics) {
@@ -159,6 +167,7 @@ impl Default for LearnerConfig {
         Self {
             algorithm: Algorithm::Sac,
             learning_rate: 1e-4,
+            actor_learning_rate: None,
             gamma: 0.99,
             tau: 0.005,
             reward_scale: 5.0,

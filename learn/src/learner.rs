@@ -212,7 +212,11 @@ impl<C> Networks<C> {
         );
         Ok(Self {
             device,
-            actor_optimizer: Adam::new(&actor_store, config.learning_rate, config.max_grad_norm),
+            actor_optimizer: Adam::new(
+                &actor_store,
+                config.actor_learning_rate.unwrap_or(config.learning_rate),
+                config.max_grad_norm,
+            ),
             critic_optimizer,
             target_parameters,
             entropy: Entropy::new(config, action_dim, device),
@@ -389,6 +393,42 @@ mod tests {
         let both: Vec<usize> = twin.target_subset(&mut rng).into_iter().copied().collect();
         assert_eq!(both, [2, 3]);
         assert_eq!(rng, before);
+    }
+
+    #[test]
+    fn the_actor_takes_steps_of_its_own_learning_rate_where_one_is_set() {
+        // Adam's first step moves every parameter by its learning rate (m̂/√v̂ = ±1).
+        let first_step = |networks: &mut Networks<Tensor>, actor: bool| {
+            let optimizer = if actor {
+                &mut networks.actor_optimizer
+            } else {
+                &mut networks.critic_optimizer
+            };
+            let before = optimizer.parameters().copy();
+            optimizer.step(before.ones_like());
+            (&before - optimizer.parameters())
+                .abs()
+                .mean(None)
+                .double_value(&[])
+        };
+        let networks = |actor_learning_rate| {
+            let config = LearnerConfig {
+                hidden: vec![8],
+                learning_rate: 1e-3,
+                actor_learning_rate,
+                ..LearnerConfig::default()
+            };
+            let architecture = config.architecture(InputShape::floats(3));
+            Networks::new(&architecture, 1, &config, Device::Cpu, |path| {
+                path.var("weight", &[4], nn::Init::Const(1.0))
+            })
+            .unwrap()
+        };
+        let mut shared = networks(None);
+        assert!((first_step(&mut shared, true) - 1e-3).abs() < 1e-6);
+        let mut two_rates = networks(Some(1e-5));
+        assert!((first_step(&mut two_rates, true) - 1e-5).abs() < 1e-8);
+        assert!((first_step(&mut two_rates, false) - 1e-3).abs() < 1e-6);
     }
 
     #[test]
