@@ -138,6 +138,15 @@ impl Config {
         }
     }
 
+    /// The limit lap of the synthetic track the env drives, delayed or not; none for the
+    /// pendulum.
+    pub fn limit_lap_time(&self) -> Option<f64> {
+        match self.train.env {
+            EnvKind::Sim => learn::run_folder::limit_lap_time(&self.sim.track),
+            EnvKind::Pendulum => None,
+        }
+    }
+
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("the config is plain TOML data")
     }
@@ -150,6 +159,33 @@ mod tests {
     #[test]
     fn empty_file_means_defaults() {
         assert_eq!(Config::parse("").unwrap(), Config::default());
+    }
+
+    #[test]
+    fn a_live_episode_is_as_long_as_a_synthetic_one_and_outlasts_a_first_lap() {
+        // A live run's episodes were cut at 1,000 steps (50 s), 1.095 × classic's limit lap:
+        // no first lap (60–86 s in the synthetic env) could finish.
+        let config = Config::default();
+        assert_eq!(config.real_time.ep_max_length, config.sim.ep_max_length);
+        let episode_seconds = config.real_time.ep_max_length as f64 * config.real_time.time_step;
+        let limit = learn::run_folder::limit_lap_time(&config.live.track).unwrap();
+        assert!(
+            episode_seconds >= 2.0 * limit,
+            "{episode_seconds} s episodes on {}, whose limit lap is {limit:.2} s",
+            config.live.track
+        );
+    }
+
+    #[test]
+    fn a_delayed_synthetic_run_keeps_its_tracks_limit_lap_and_the_pendulum_has_none() {
+        let classic = Config::parse("[sim]\ntrack = \"classic\"").unwrap();
+        let delayed = Config::parse("[sim]\ntrack = \"classic\"\n[train]\ndelayed = true").unwrap();
+        assert_eq!(delayed.world_name(), "classic (delayed)");
+        let limit = classic.limit_lap_time().unwrap();
+        assert!((limit - 45.66).abs() < 0.01, "classic's limit lap: {limit}");
+        assert_eq!(delayed.limit_lap_time(), Some(limit));
+        let pendulum = Config::parse("[train]\nenv = \"pendulum\"").unwrap();
+        assert_eq!(pendulum.limit_lap_time(), None);
     }
 
     #[test]

@@ -12,7 +12,7 @@ use anyhow::Context;
 use capture::{CaptureMethod, WindowCapture};
 use clap::Args;
 use env::{Env, LiveConfig, LiveProfile, LiveRacing, RealTimeEnv};
-use learn::run_folder::{CONFIG_KEY, POLICY_FILE};
+use learn::run_folder::{CONFIG_KEY, POLICY_FILE, limit_lap_time};
 use learn::{EpisodeReport, Evaluation, LapSummary, evaluate_until};
 use policy::{Policy, PolicyFile};
 use tracks::game::WINDOW_TITLE;
@@ -101,14 +101,17 @@ pub fn run(args: RunArgs, local: &Config) -> anyhow::Result<()> {
     }
     let reports: Vec<EpisodeReport> = driven.laps.into_iter().map(|e| e.report).collect();
     print_laps(&reports, args.json)?;
-    let track = match (live_game, live.profile) {
-        (false, _) => config.world_name(),
-        (true, LiveProfile::Sim) => live.track.clone(),
-        (true, LiveProfile::Trackmania) => live.map.clone().unwrap_or_else(|| "TrackMania".into()),
+    let (track, limit) = match (live_game, live.profile) {
+        (false, _) => (config.world_name(), config.limit_lap_time()),
+        (true, LiveProfile::Sim) => (live.track.clone(), limit_lap_time(&live.track)),
+        (true, LiveProfile::Trackmania) => {
+            let map = live.map.clone().unwrap_or_else(|| "TrackMania".into());
+            (map, None)
+        }
     };
     let summary = LapSummary {
         live_loop,
-        ..LapSummary::new(&track, &reports)
+        ..LapSummary::new(&track, limit, &reports)
     };
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);

@@ -187,7 +187,7 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
         env_steps: counters.env_steps,
         updates: counters.updates,
         wall_seconds: counters.wall_seconds,
-        ..LapSummary::new(&config.world_name(), &reports)
+        ..LapSummary::new(&config.world_name(), config.limit_lap_time(), &reports)
     };
     write_json(&dir.join(SUMMARY_FILE), &summary)?;
     println!("final evaluation: {summary}");

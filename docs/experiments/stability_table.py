@@ -35,7 +35,9 @@ def row(run):
     final = "running"
     if summary_path.exists():
         s = json.loads(summary_path.read_text())
-        lap = f"{s['mean_lap_time']:.2f} s = {s['limit_ratio']:.3f} × limit" if s["finished"] else "–"
+        # Runs of a delayed env made before 22 December 2026 have no limit lap in their summary.
+        ratio = f" = {s['limit_ratio']:.3f} × limit" if s["limit_ratio"] is not None else ""
+        lap = f"{s['mean_lap_time']:.2f} s{ratio}" if s["finished"] else "–"
         first_finish = s["first_finish_seconds"]
         first_finish = f"{first_finish / 60:.1f} min" if first_finish is not None else "none"
         final = f"{s['finished']}/{s['laps']}, {lap}; first training finish {first_finish}"

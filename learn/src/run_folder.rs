@@ -261,13 +261,13 @@ pub struct LapSummary {
 }
 
 impl LapSummary {
-    /// The laps of `reports` on `track` (a synthetic track's name gives its limit lap).
-    pub fn new(track: &str, reports: &[EpisodeReport]) -> Self {
+    /// The laps of `reports` on `track`, against the track's limit lap where it has one
+    /// ([`limit_lap_time`]: a synthetic track's).
+    pub fn new(track: &str, limit_lap_time: Option<f64>, reports: &[EpisodeReport]) -> Self {
         let laps: Vec<f64> = reports
             .iter()
             .filter_map(|r| r.lap_time.filter(|_| r.finished))
             .collect();
-        let limit_lap_time = limit_lap_time(track);
         let mean = (!laps.is_empty()).then(|| laps.iter().sum::<f64>() / laps.len() as f64);
         Self {
             track: track.into(),

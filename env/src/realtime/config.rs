@@ -19,7 +19,8 @@ pub struct RealTimeConfig {
     pub timeout_factor: f64,
     /// Actions kept in the observation, oldest first.
     pub act_buf_len: usize,
-    /// Steps after which an episode is truncated.
+    /// Steps after which an episode is truncated: 2,000 (100 s at 20 Hz), as in the synthetic
+    /// env, so that a learner's first laps (60–86 s on classic) can finish.
     pub ep_max_length: usize,
     /// Pause the world (release the controls) as soon as an episode ends.
     pub wait_on_done: bool,
@@ -46,7 +47,7 @@ impl Default for RealTimeConfig {
             obs_capture: 0.04,
             timeout_factor: 1.0,
             act_buf_len: 2,
-            ep_max_length: 1000,
+            ep_max_length: 2000,
             wait_on_done: true,
             capture: CaptureTiming::Step,
         }
