@@ -424,11 +424,15 @@ mod tests {
             })
             .unwrap()
         };
+        // Within 5 %: f32 parameters near 1 round each step by up to 6e-8.
+        let close =
+            |step: f64, learning_rate: f64| (step - learning_rate).abs() < 0.05 * learning_rate;
         let mut shared = networks(None);
-        assert!((first_step(&mut shared, true) - 1e-3).abs() < 1e-6);
+        assert!(close(first_step(&mut shared, true), 1e-3));
         let mut two_rates = networks(Some(1e-5));
-        assert!((first_step(&mut two_rates, true) - 1e-5).abs() < 1e-8);
-        assert!((first_step(&mut two_rates, false) - 1e-3).abs() < 1e-6);
+        let actor_step = first_step(&mut two_rates, true);
+        assert!(close(actor_step, 1e-5), "the actor stepped {actor_step:e}");
+        assert!(close(first_step(&mut two_rates, false), 1e-3));
     }
 
     #[test]
