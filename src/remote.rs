@@ -294,7 +294,12 @@ pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {
     );
     let on_event = |event: WorkerEvent<'_>| match event {
         WorkerEvent::Episode(e) => println!(
-            "episode {}: return {:.1}, {} steps{} (weights v{})",
+            "{} {}: return {:.1}, {} steps{} (weights v{})",
+            if e.evaluation {
+                "evaluation episode"
+            } else {
+                "episode"
+            },
             e.episode,
             e.episode_return,
             e.length,

@@ -264,12 +264,22 @@ impl Learning {
 
     /// The current actor, with its shape, as a policy file.
     pub fn write_policy(&self, path: &Path) -> Result<(), CheckpointError> {
+        self.write_actor(path, &self.learner.policy_state())
+    }
+
+    /// An actor of this run's shape (`state` named as the learner's `policy_state`), as a
+    /// policy file: a remote worker's evaluated actor, for instance.
+    pub fn write_actor(
+        &self,
+        path: &Path,
+        state: &[(String, tch::Tensor)],
+    ) -> Result<(), CheckpointError> {
         let mut metadata = self.metadata_now();
         metadata.insert(
             POLICY_KEY.into(),
             serde_json::to_string(&self.shape).expect("plain data"),
         );
-        checkpoint::write(path, &self.learner.policy_state(), metadata)
+        checkpoint::write(path, state, metadata)
     }
 
     /// Refuses networks that diverged: the first tensor of `state` (the actor's, or every

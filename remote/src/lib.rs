@@ -40,8 +40,9 @@ pub mod proto {
 }
 
 /// The protocol version of every hello, sample batch and weights message; bump it on any
-/// change an older peer would misread. (2: NATS instead of rtrl's gRPC relay.)
-pub const PROTOCOL: u32 = 2;
+/// change an older peer would misread. (2: NATS instead of rtrl's gRPC relay; 3: evaluation
+/// episodes, which carry the weights they were driven with.)
+pub const PROTOCOL: u32 = 3;
 /// This build's version, for messages.
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 
@@ -104,6 +105,11 @@ pub struct RemoteConfig {
     pub publish_every: usize,
     /// When a worker swaps to weights that arrived.
     pub swap: Swap,
+    /// Every this many episodes a worker drives an evaluation episode: the deterministic actor
+    /// it has, unchanged for the whole episode, its weights sent back with the episode; the
+    /// trainer keeps the best evaluated actor as the run's policy (0: no evaluations, the
+    /// policy is the latest actor). Evaluation steps are learnt from like any other.
+    pub evaluate_every: u64,
     /// Reconnection waits: from `backoff_initial` seconds, doubled up to `backoff_max`.
     pub backoff_initial: f64,
     pub backoff_max: f64,
@@ -131,6 +137,7 @@ impl Default for RemoteConfig {
             batch_seconds: 0.5,
             publish_every: 200,
             swap: Swap::Episode,
+            evaluate_every: 5,
             backoff_initial: 0.2,
             backoff_max: 5.0,
         }

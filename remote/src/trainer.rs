@@ -5,6 +5,8 @@
 //! feed's position, and a resumed trainer reads on after it: samples it had acknowledged but
 //! not yet checkpointed come again from the stream.
 
+use std::collections::HashMap;
+use std::hash::{BuildHasher, Hash, Hasher, RandomState};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -18,12 +20,15 @@ use tokio_stream::StreamExt;
 
 use super::link::{InProcessTrainer, TrainerLink};
 use super::nats::{self, Backoff, Connection, Credentials, Reachability, Role};
-use super::proto::{SampleBatch, Weights};
+use super::proto::{EpisodeSummary, SampleBatch, Weights};
 use super::samples::SampleDecoder;
 use super::{RemoteConfig, RemoteError, weights};
 use learn::run_folder::POLICY_FILE;
-use learn::{EpisodeReport, Learning, LoopFigures, TrainEvent, UpdateReports};
+use learn::{EpisodeReport, Evaluation, Learning, LoopFigures, Score, TrainEvent, UpdateReports};
 use policy::InputShape;
+
+/// An actor's tensors by name, as a learner's `policy_state` gives them.
+type NamedTensors = Vec<(String, tch::Tensor)>;
 
 /// What the trainer tells its caller besides [`TrainEvent`]s.
 pub enum TrainerEvent<'a> {
@@ -55,6 +60,11 @@ pub struct RemoteTrainer {
     /// This process's run id: workers take its versions as new even after a restart.
     run: u64,
     rng: ChaCha8Rng,
+    /// A keyed digest of each actor it published, by version: an evaluated actor is kept
+    /// only if it is one of them, so that a worker's token cannot make weights of its own the
+    /// run's policy.
+    published: HashMap<u64, u64>,
+    digest_key: RandomState,
 }
 
 enum Status {
@@ -85,7 +95,19 @@ impl RemoteTrainer {
             rng: ChaCha8Rng::seed_from_u64(settings.seed),
             settings,
             learning,
+            published: HashMap::new(),
+            digest_key: RandomState::new(),
         }
+    }
+
+    /// The keyed digest of a weights message's run, version and tensors.
+    fn digest(&self, weights: &Weights) -> u64 {
+        let mut hasher = self.digest_key.build_hasher();
+        (weights.run, weights.version).hash(&mut hasher);
+        for tensor in &weights.tensors {
+            (&tensor.name, &tensor.shape, &tensor.data).hash(&mut hasher);
+        }
+        hasher.finish()
     }
 
     pub fn learning(&self) -> &Learning {
@@ -93,8 +115,8 @@ impl RemoteTrainer {
     }
 
     /// Learns until `[train] steps` samples have arrived or `stop` is raised; checkpoints on
-    /// the way and at the end (the policy file is the latest actor). Fails on a refused token;
-    /// a server that is away is waited for.
+    /// the way and at the end. The policy file is the best actor the workers evaluated, or the
+    /// latest until one was. Fails on a refused token; a server that is away is waited for.
     pub fn run(
         &mut self,
         link: TrainerLink,
@@ -156,7 +178,7 @@ impl RemoteTrainer {
             });
             let Ok(Some(arrival)) = wait else { continue };
             let published_before = self.learning.counters().updates / publish_every;
-            self.learn(arrival, &mut reports, &mut on_event);
+            self.learn(arrival, &mut reports, &mut on_event)?;
             self.learning.counters_mut().wall_seconds =
                 wall_before + session.elapsed().as_secs_f64();
             let counters = self.learning.counters();
@@ -180,14 +202,14 @@ impl RemoteTrainer {
         Ok(())
     }
 
-    /// One batch into the memory, its episodes reported, the updates it owes made; the feed's
-    /// position moves past it either way.
+    /// One batch into the memory, its episodes reported (an evaluated actor kept if it is the
+    /// best), the updates it owes made; the feed's position moves past it either way.
     fn learn(
         &mut self,
         arrival: Arrival,
         reports: &mut UpdateReports,
         on_event: &mut impl FnMut(TrainerEvent<'_>),
-    ) {
+    ) -> Result<(), RemoteError> {
         self.learning.counters_mut().feed_position = arrival.sequence;
         let batch = match arrival.batch {
             Ok(batch) => batch,
@@ -196,7 +218,7 @@ impl RemoteTrainer {
                     worker: "?",
                     reason,
                 });
-                return;
+                return Ok(());
             }
         };
         let batch = &batch;
@@ -207,7 +229,7 @@ impl RemoteTrainer {
                     worker: &batch.worker,
                     reason: error.to_string(),
                 });
-                return;
+                return Ok(());
             }
         };
         let refused = runs
@@ -219,7 +241,7 @@ impl RemoteTrainer {
                 worker: &batch.worker,
                 reason: error.to_string(),
             });
-            return;
+            return Ok(());
         }
         let mut steps = 0;
         for run in &runs {
@@ -232,8 +254,8 @@ impl RemoteTrainer {
                     on_event(TrainerEvent::Train(TrainEvent::Updates(&stats)));
                 }
             });
-        let counters = self.learning.counters();
         for episode in &batch.episodes {
+            let counters = self.learning.counters();
             let report = EpisodeReport {
                 episode: episode.episode,
                 env_steps: counters.env_steps,
@@ -242,19 +264,77 @@ impl RemoteTrainer {
                 length: episode.length as usize,
                 finished: episode.finished,
                 lap_time: episode.lap_time,
-                evaluation: false,
+                evaluation: episode.evaluation,
                 wall_seconds: counters.wall_seconds,
                 worker: Some(batch.worker.clone()),
                 live_loop: episode.live_loop.map(LoopFigures::from),
             };
-            on_event(TrainerEvent::Train(TrainEvent::Episode(&report)));
+            if !episode.evaluation {
+                on_event(TrainerEvent::Train(TrainEvent::Episode(&report)));
+                continue;
+            }
+            let evaluation = Evaluation {
+                report,
+                positions: Vec::new(),
+            };
+            on_event(TrainerEvent::Train(TrainEvent::Evaluation(
+                std::slice::from_ref(&evaluation),
+            )));
+            match self.new_best(&evaluation, episode) {
+                Ok(Some((score, actor))) => {
+                    self.learning
+                        .write_actor(&self.learning.dir().join(POLICY_FILE), &actor)?;
+                    self.learning.counters_mut().best = Some(score);
+                    on_event(TrainerEvent::Train(TrainEvent::BestPolicy(&score)));
+                }
+                Ok(None) => {}
+                Err(reason) => on_event(TrainerEvent::Rejected {
+                    worker: &batch.worker,
+                    reason: format!("its evaluated actor: {reason}"),
+                }),
+            }
         }
+        Ok(())
+    }
+
+    /// The score and actor of a worker's evaluation if it beats the best so far; an error if
+    /// its weights are missing or not an actor this trainer published.
+    fn new_best(
+        &self,
+        evaluation: &Evaluation,
+        episode: &EpisodeSummary,
+    ) -> Result<Option<(Score, NamedTensors)>, RemoteError> {
+        let score = Score::of(
+            std::slice::from_ref(evaluation),
+            evaluation.report.env_steps,
+        );
+        if self
+            .learning
+            .counters()
+            .best
+            .is_some_and(|best| !score.beats(&best))
+        {
+            return Ok(None);
+        }
+        let sent = episode.policy.as_ref().ok_or_else(|| {
+            RemoteError::Weights("an evaluation episode came without its weights".into())
+        })?;
+        if sent.run != self.run || self.published.get(&sent.version) != Some(&self.digest(sent)) {
+            return Err(RemoteError::Weights(format!(
+                "version {} is not an actor this trainer published (a trainer restarted since, \
+                 or weights of the worker's own)",
+                sent.version
+            )));
+        }
+        let (_, tensors) = weights::decode(sent)?;
+        let actor = weights::to_tensors(&self.learning.learner().policy_state(), &tensors)?;
+        Ok(Some((score, actor)))
     }
 
     /// Hands the actor to the publishing task (which sends the newest it has); an actor that
     /// diverged is never published.
     fn publish(
-        &self,
+        &mut self,
         newest: &watch::Sender<Option<Arc<Weights>>>,
         on_event: &mut impl FnMut(TrainerEvent<'_>),
     ) -> Result<(), RemoteError> {
@@ -269,15 +349,19 @@ impl RemoteTrainer {
             &weights::from_tensors(&actor),
             (counters.updates, counters.env_steps),
         );
+        self.published.insert(version, self.digest(&weights));
         newest.send_replace(Some(Arc::new(weights)));
         on_event(TrainerEvent::Published(version));
         Ok(())
     }
 
+    /// The checkpoint, and the latest actor as the policy file until a worker evaluated one.
     fn checkpoint(&self, on_event: &mut impl FnMut(TrainerEvent<'_>)) -> Result<(), RemoteError> {
         self.learning.save()?;
-        self.learning
-            .write_policy(&self.learning.dir().join(POLICY_FILE))?;
+        if self.learning.counters().best.is_none() {
+            self.learning
+                .write_policy(&self.learning.dir().join(POLICY_FILE))?;
+        }
         on_event(TrainerEvent::Train(TrainEvent::Checkpoint(
             self.learning.dir(),
         )));
@@ -472,5 +556,110 @@ async fn in_process_feed(mut samples: mpsc::Receiver<SampleBatch>, arrived: mpsc
         if arrived.send(arrival).await.is_err() {
             return;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use env::sim::{RacingSettings, SimConfig, SimEnv};
+    use env::{Env, ObservationSpace};
+    use learn::{LearnerConfig, TrainConfig, build_learner};
+
+    use super::*;
+
+    fn space() -> (ObservationSpace, usize) {
+        let env = SimEnv::new(&SimConfig::default(), &RacingSettings::default(), 0).unwrap();
+        (env.observation_space(), env.action_space().dim)
+    }
+
+    #[test]
+    fn only_an_actor_the_trainer_published_can_become_the_runs_policy() {
+        let dir = tempfile::tempdir().unwrap();
+        let (space, action_dim) = space();
+        let config = LearnerConfig {
+            hidden: vec![8],
+            ..LearnerConfig::default()
+        };
+        let learner = build_learner(&space, action_dim, config, tch::Device::Cpu).unwrap();
+        let learning = Learning::new(
+            learner,
+            &space,
+            action_dim,
+            TrainConfig::default(),
+            dir.path(),
+            BTreeMap::new(),
+        );
+        let settings = TrainerSettings {
+            name: "trainer".into(),
+            config: RemoteConfig::default(),
+            seed: 0,
+        };
+        let mut trainer = RemoteTrainer::new(learning, settings);
+        let (newest, _workers) = watch::channel(None);
+        trainer.publish(&newest, &mut |_| {}).unwrap();
+        let published = Weights::clone(newest.borrow().as_ref().unwrap());
+        let evaluation = Evaluation {
+            report: EpisodeReport {
+                episode_return: 12.5,
+                evaluation: true,
+                ..EpisodeReport::default()
+            },
+            positions: Vec::new(),
+        };
+        let version = published.version;
+        let sent = |weights: Option<Weights>| EpisodeSummary {
+            evaluation: true,
+            policy_version: version,
+            policy: weights,
+            ..EpisodeSummary::default()
+        };
+
+        let kept = trainer.new_best(&evaluation, &sent(Some(published.clone())));
+        let (score, actor) = kept.unwrap().expect("the first evaluation is the best");
+        assert_eq!(score.mean_return, 12.5);
+        let ours: HashMap<String, tch::Tensor> = trainer
+            .learning
+            .learner()
+            .policy_state()
+            .into_iter()
+            .collect();
+        assert_eq!(actor.len(), ours.len());
+        for (name, kept) in &actor {
+            assert!(kept.equal(&ours[name]), "{name}");
+        }
+
+        let mut forged = published.clone();
+        forged.tensors[0].data[0] ^= 1;
+        let mut other_run = published.clone();
+        other_run.run ^= 1;
+        for (case, weights) in [("forged", Some(forged)), ("another run's", Some(other_run))] {
+            let error = trainer.new_best(&evaluation, &sent(weights)).unwrap_err();
+            assert!(
+                error
+                    .to_string()
+                    .contains("not an actor this trainer published"),
+                "{case}: {error}"
+            );
+        }
+        let error = trainer.new_best(&evaluation, &sent(None)).unwrap_err();
+        assert!(error.to_string().contains("without its weights"), "{error}");
+
+        // A worse evaluation than the best is not kept.
+        trainer.learning.counters_mut().best = Some(score);
+        let worse = Evaluation {
+            report: EpisodeReport {
+                episode_return: 3.0,
+                ..evaluation.report.clone()
+            },
+            positions: Vec::new(),
+        };
+        assert!(
+            trainer
+                .new_best(&worse, &sent(Some(published)))
+                .unwrap()
+                .is_none()
+        );
     }
 }

@@ -29,6 +29,31 @@ pub fn from_tensors(tensors: &[(String, tch::Tensor)]) -> Vec<(String, Weights)>
         .collect()
 }
 
+/// Decoded weights as tensors named and shaped as `like` (a learner's `policy_state`), on
+/// the CPU; a clear error if one is missing or of another shape.
+#[cfg(feature = "trainer")]
+pub fn to_tensors(
+    like: &[(String, tch::Tensor)],
+    weights: &HashMap<String, Weights>,
+) -> Result<Vec<(String, tch::Tensor)>, RemoteError> {
+    like.iter()
+        .map(|(name, tensor)| {
+            let size = tensor.size();
+            match weights.get(name) {
+                Some(w) if w.shape.iter().map(|&d| d as i64).eq(size.iter().copied()) => Ok((
+                    name.clone(),
+                    tch::Tensor::from_slice(&w.values).view(&size[..]),
+                )),
+                Some(w) => Err(RemoteError::Weights(format!(
+                    "{name} has shape {:?}, the actor's {size:?}",
+                    w.shape
+                ))),
+                None => Err(RemoteError::Weights(format!("{name} is missing"))),
+            }
+        })
+        .collect()
+}
+
 /// The broadcast of an actor's `tensors`.
 pub fn encode(
     run: u64,

@@ -141,13 +141,18 @@ impl Outbox {
     }
 }
 
+/// An actor the trainer published: its version, the policy built from it, and the weights
+/// themselves (sent back with the evaluation episodes it drives).
+struct Actor {
+    version: u64,
+    updates: u64,
+    policy: Box<Policy>,
+    weights: Arc<Weights>,
+}
+
 /// What the network threads tell the env loop.
 enum NetEvent {
-    Weights {
-        version: u64,
-        updates: u64,
-        policy: Box<Policy>,
-    },
+    Weights(Actor),
     Connected,
     Disconnected(String),
     Fatal(RemoteError),
@@ -209,8 +214,8 @@ pub fn run<E: Env>(
     let mut noise = (settings.exploration_correlation > 0.0)
         .then(|| CorrelatedNoise::new(action_dim, settings.exploration_correlation));
     let mut report = WorkerReport::default();
-    let mut policy: Option<(u64, Box<Policy>)> = None;
-    let mut arrived: Option<(u64, u64, Box<Policy>)> = None;
+    let mut actor: Option<Actor> = None;
+    let mut arrived: Option<Actor> = None;
     let period = settings
         .max_rate
         .map(|hz| Duration::from_secs_f64(1.0 / hz));
@@ -237,17 +242,13 @@ pub fn run<E: Env>(
     };
     // The step count when the server went away.
     let mut away_since: Option<u64> = None;
-    let mut drain = |arrived: &mut Option<(u64, u64, Box<Policy>)>,
+    let mut drain = |arrived: &mut Option<Actor>,
                      steps: u64,
                      on_event: &mut dyn FnMut(WorkerEvent<'_>)|
      -> Result<(), RemoteError> {
         while let Ok(event) = incoming.try_recv() {
             match event {
-                NetEvent::Weights {
-                    version,
-                    updates,
-                    policy,
-                } => *arrived = Some((version, updates, policy)),
+                NetEvent::Weights(new) => *arrived = Some(new),
                 NetEvent::Connected => on_event(WorkerEvent::Connected {
                     steps_while_away: steps - away_since.take().unwrap_or(steps),
                 }),
@@ -265,8 +266,9 @@ pub fn run<E: Env>(
         && settings.episodes.is_none_or(|n| report.episodes < n)
     {
         drain(&mut arrived, report.steps, &mut on_event)?;
-        swap(&mut policy, &mut arrived, &mut report, &mut on_event);
+        swap(&mut actor, &mut arrived, &mut report, &mut on_event);
         let episode = report.episodes;
+        let evaluation = actor.is_some() && is_evaluation(settings.config.evaluate_every, episode);
         let (mut observation, _) = env.reset(Some(worker_reset_seed(settings.seed, episode)))?;
         encoder.start(&observation)?;
         if let Some(noise) = &mut noise {
@@ -274,19 +276,21 @@ pub fn run<E: Env>(
         }
         let mut summary = EpisodeSummary {
             episode,
-            policy_version: policy.as_ref().map_or(0, |(v, _)| *v),
+            policy_version: actor.as_ref().map_or(0, |a| a.version),
+            evaluation,
             ..EpisodeSummary::default()
         };
         loop {
             drain(&mut arrived, report.steps, &mut on_event)?;
-            if settings.config.swap == Swap::Immediate {
-                swap(&mut policy, &mut arrived, &mut report, &mut on_event);
+            if settings.config.swap == Swap::Immediate && !evaluation {
+                swap(&mut actor, &mut arrived, &mut report, &mut on_event);
             }
-            let action = match (&policy, &mut noise) {
-                (Some((_, policy)), Some(noise)) => {
+            let action = match (actor.as_ref().map(|a| &a.policy), &mut noise) {
+                (Some(policy), _) if evaluation => policy.act(&observation),
+                (Some(policy), Some(noise)) => {
                     policy.act_with_noise(&observation, noise.next(&mut rng))
                 }
-                (Some((_, policy)), None) => policy.sample(&observation, &mut rng),
+                (Some(policy), None) => policy.sample(&observation, &mut rng),
                 (None, _) => (0..action_dim)
                     .map(|_| rng.random_range(-1.0..=1.0))
                     .collect(),
@@ -310,6 +314,9 @@ pub fn run<E: Env>(
                 summary.live_loop = env
                     .loop_report()
                     .map(|report| learn::LoopFigures::from(&report).into());
+                if evaluation {
+                    summary.policy = actor.as_ref().map(|a| Weights::clone(&a.weights));
+                }
                 on_event(WorkerEvent::Episode(&summary));
                 encoder.episode(summary);
                 flush(&mut encoder, &mut last_batch, &mut on_event)?;
@@ -351,22 +358,31 @@ pub fn run<E: Env>(
 
 /// Starts driving with the weights that arrived, if any.
 fn swap(
-    policy: &mut Option<(u64, Box<Policy>)>,
-    arrived: &mut Option<(u64, u64, Box<Policy>)>,
+    actor: &mut Option<Actor>,
+    arrived: &mut Option<Actor>,
     report: &mut WorkerReport,
     on_event: &mut dyn FnMut(WorkerEvent<'_>),
 ) {
-    if let Some((version, updates, new)) = arrived.take() {
-        *policy = Some((version, new));
-        report.versions.push(version);
-        on_event(WorkerEvent::Weights { version, updates });
+    if let Some(new) = arrived.take() {
+        report.versions.push(new.version);
+        on_event(WorkerEvent::Weights {
+            version: new.version,
+            updates: new.updates,
+        });
+        *actor = Some(new);
     }
+}
+
+/// Whether a worker's episode k (counted from 0) is an evaluation: every `every`-th, the
+/// first of them episode `every` − 1 (never with 0).
+fn is_evaluation(every: u64, episode: u64) -> bool {
+    every > 0 && episode % every == every - 1
 }
 
 /// The reset seed of a worker's episode k, apart from every other worker's when their seeds
 /// differ. (Not `env::episode_seed`: with those resets the remote learning test's trainer
 /// learnt too little within the test's budget in 2 runs of 2; with these it passes.)
-fn worker_reset_seed(seed: u64, episode: u64) -> u64 {
+pub fn worker_reset_seed(seed: u64, episode: u64) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ episode
 }
 
@@ -382,19 +398,20 @@ struct Accept {
 impl Accept {
     /// Hands `weights` to the env loop unless they are not newer; false once the loop is gone
     /// or the weights cannot be used (the loop then stops on the error).
-    fn weights(&mut self, weights: &Weights) -> bool {
+    fn weights(&mut self, weights: Arc<Weights>) -> bool {
         let (run, version) = (weights.run, weights.version);
         if run == self.have.0 && version <= self.have.1 {
             return true;
         }
-        let event = match weights::policy(weights, &self.space, self.action_dim) {
+        let event = match weights::policy(&weights, &self.space, self.action_dim) {
             Ok(policy) => {
                 self.have = (run, version);
-                NetEvent::Weights {
+                NetEvent::Weights(Actor {
                     version,
                     updates: weights.updates,
                     policy: Box::new(policy),
-                }
+                    weights,
+                })
             }
             Err(error) => {
                 let _ = self.events.send(NetEvent::Fatal(error));
@@ -409,7 +426,7 @@ impl Accept {
         let weights = nats::check_protocol(headers)
             .and_then(|()| Weights::decode(payload).map_err(|e| e.to_string()));
         match weights {
-            Ok(weights) => self.weights(&weights),
+            Ok(weights) => self.weights(Arc::new(weights)),
             Err(reason) => {
                 let _ = self
                     .events
@@ -566,7 +583,7 @@ async fn in_process_watch(mut weights: watch::Receiver<Option<Arc<Weights>>>, mu
     loop {
         let newest = weights.borrow_and_update().clone();
         if let Some(newest) = newest
-            && !accept.weights(&newest)
+            && !accept.weights(newest)
         {
             return;
         }
