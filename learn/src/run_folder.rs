@@ -443,13 +443,7 @@ impl RunLog {
                 if let Some(lap) = report.lap_time.filter(|_| report.finished) {
                     events.scalar("train/lap_time", lap);
                 }
-                if let Some(live) = &report.live_loop {
-                    events.scalar("loop/mean_period_ms", live.mean_period_ms);
-                    events.scalar("loop/start_jitter_p99_ms", live.jitter_p99_ms);
-                    events.scalar("loop/observation_age_p50_ms", live.observation_age_p50_ms);
-                    events.scalar("loop/observation_age_p99_ms", live.observation_age_p99_ms);
-                    events.scalar("loop/timeouts", live.timeouts as f64);
-                }
+                loop_scalars(events, report);
                 events.end_step(report.env_steps)?;
                 events.flush()
             }
@@ -463,6 +457,8 @@ impl RunLog {
                 if let Some(lap) = summary.mean_finished_lap {
                     events.scalar("eval/lap_time", lap);
                 }
+                // A live worker's evaluation episode is driven by the same loop.
+                loop_scalars(events, &first.report);
                 events.end_step(first.report.env_steps)?;
                 events.flush()
             }
@@ -519,6 +515,17 @@ impl RunLog {
             }
         }
         Ok(())
+    }
+}
+
+/// A live loop's figures at an episode's end, where it has them.
+fn loop_scalars(events: &mut EventFile, report: &EpisodeReport) {
+    if let Some(live) = &report.live_loop {
+        events.scalar("loop/mean_period_ms", live.mean_period_ms);
+        events.scalar("loop/start_jitter_p99_ms", live.jitter_p99_ms);
+        events.scalar("loop/observation_age_p50_ms", live.observation_age_p50_ms);
+        events.scalar("loop/observation_age_p99_ms", live.observation_age_p99_ms);
+        events.scalar("loop/timeouts", live.timeouts as f64);
     }
 }
 
