@@ -43,7 +43,7 @@ pub struct SimConfig {
     pub start_lateral: f64,
     /// Largest heading error of a seeded start, degrees.
     pub start_heading: f64,
-    /// Steps after which an episode is truncated. Longer than the live loop's 1000 because a
+    /// Steps after which an episode is truncated: 2000, as the live loop's, because a
     /// learner's first laps of `classic` take 60–80 s (1200–1600 steps at 20 Hz).
     pub ep_max_length: usize,
 }
