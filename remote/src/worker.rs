@@ -141,11 +141,9 @@ impl Outbox {
     }
 }
 
-/// An actor the trainer published: its version, the policy built from it, and the weights
-/// themselves (sent back with the evaluation episodes it drives).
+/// An actor the trainer published: the policy built from it, and the weights themselves
+/// (their version and counters; sent back with the evaluation episodes it drives).
 struct Actor {
-    version: u64,
-    updates: u64,
     policy: Box<Policy>,
     weights: Arc<Weights>,
 }
@@ -276,7 +274,7 @@ pub fn run<E: Env>(
         }
         let mut summary = EpisodeSummary {
             episode,
-            policy_version: actor.as_ref().map_or(0, |a| a.version),
+            policy_version: actor.as_ref().map_or(0, |a| a.weights.version),
             evaluation,
             ..EpisodeSummary::default()
         };
@@ -364,10 +362,10 @@ fn swap(
     on_event: &mut dyn FnMut(WorkerEvent<'_>),
 ) {
     if let Some(new) = arrived.take() {
-        report.versions.push(new.version);
+        report.versions.push(new.weights.version);
         on_event(WorkerEvent::Weights {
-            version: new.version,
-            updates: new.updates,
+            version: new.weights.version,
+            updates: new.weights.updates,
         });
         *actor = Some(new);
     }
@@ -407,8 +405,6 @@ impl Accept {
             Ok(policy) => {
                 self.have = (run, version);
                 NetEvent::Weights(Actor {
-                    version,
-                    updates: weights.updates,
                     policy: Box::new(policy),
                     weights,
                 })
