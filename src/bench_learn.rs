@@ -39,17 +39,28 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
     let cnn_updates = (updates / 100).max(3);
     // REDQ: SAC with an ensemble of 10 critics, each target the minimum of a random pair.
     let (twin, redq) = ((2, 2), (10, 2));
-    for (name, algorithm, space, updates, (critics, target_critics)) in [
-        ("sac", Algorithm::Sac, lidar.clone(), updates, twin),
-        ("redq", Algorithm::Sac, lidar, updates, redq),
-        ("dcac", Algorithm::Dcac, delayed, updates, twin),
-        ("sac-cnn", Algorithm::Sac, images, cnn_updates, twin),
+    // SAC's MLP update runs hand-written (learn/src/mlp_sac.rs); "sac-autograd" is the same
+    // update through libtorch's autograd, for comparison.
+    for (name, algorithm, space, updates, (critics, target_critics), handwritten_update) in [
+        ("sac", Algorithm::Sac, lidar.clone(), updates, twin, true),
+        (
+            "sac-autograd",
+            Algorithm::Sac,
+            lidar.clone(),
+            updates,
+            twin,
+            false,
+        ),
+        ("redq", Algorithm::Sac, lidar, updates, redq, true),
+        ("dcac", Algorithm::Dcac, delayed, updates, twin, true),
+        ("sac-cnn", Algorithm::Sac, images, cnn_updates, twin, true),
     ] {
         tch::manual_seed(config.seed as i64);
         let learner_config = LearnerConfig {
             algorithm,
             critics,
             target_critics,
+            handwritten_update,
             ..base.clone()
         };
         let (batch, hidden) = (learner_config.batch_size, learner_config.hidden.clone());

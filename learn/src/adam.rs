@@ -90,6 +90,20 @@ impl Adam {
         &self.parameters
     }
 
+    /// Where each variable lies in [`Adam::parameters`]: its name → (offset, length).
+    pub fn layout(&self) -> HashMap<String, (usize, usize)> {
+        let mut offset = 0;
+        self.names
+            .iter()
+            .zip(&self.variables)
+            .map(|(name, variable)| {
+                let length = variable.numel();
+                offset += length;
+                (name.clone(), (offset - length, length))
+            })
+            .collect()
+    }
+
     /// Gradients of `loss` for this optimiser's parameters alone, then one Adam step. Only
     /// these gradients are computed: the actor's loss runs through the critics, and their
     /// weight gradients, which nothing uses, are never formed.

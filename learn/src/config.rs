@@ -99,6 +99,10 @@ pub struct LearnerConfig {
     /// 2021) — a random M of them drawn anew each update, while the actor then climbs the
     /// ensemble's mean instead of its minimum.
     pub target_critics: usize,
+    /// SAC's update written out for MLPs on the CPU (`learn/src/mlp_sac.rs`: the same
+    /// equations without libtorch's per-operation cost) wherever it applies: no CNN, no
+    /// layer normalisation. `false` runs every update through libtorch's autograd.
+    pub handwritten_update: bool,
 }
 
 impl LearnerConfig {
@@ -182,6 +186,7 @@ impl Default for LearnerConfig {
             huber_delta: None,
             critics: 2,
             target_critics: 2,
+            handwritten_update: true,
         }
     }
 }

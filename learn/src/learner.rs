@@ -169,7 +169,7 @@ pub struct Networks<C> {
     /// The targets' variables, flat, in the order of the critic optimiser's.
     target_parameters: Tensor,
     /// M: how many target critics each target takes its minimum over.
-    target_critics: usize,
+    pub target_critics: usize,
     pub entropy: Entropy,
 }
 
@@ -233,14 +233,24 @@ impl<C> Networks<C> {
     /// The target critics the next target takes its minimum over: all of them, or REDQ's
     /// random subset M of the N, drawn anew each update (Chen et al. 2021, Alg. 1 line 5).
     pub fn target_subset(&self, rng: &mut ChaCha8Rng) -> Vec<&C> {
-        let ensemble = self.targets.len();
-        if self.target_critics == ensemble {
-            return self.targets.iter().collect();
-        }
-        rand::seq::index::sample(rng, ensemble, self.target_critics)
+        self.target_indices(rng)
             .into_iter()
             .map(|i| &self.targets[i])
             .collect()
+    }
+
+    /// [`Networks::target_subset`] as indices into the ensemble.
+    pub fn target_indices(&self, rng: &mut ChaCha8Rng) -> Vec<usize> {
+        let ensemble = self.targets.len();
+        if self.target_critics == ensemble {
+            return (0..ensemble).collect();
+        }
+        rand::seq::index::sample(rng, ensemble, self.target_critics).into_vec()
+    }
+
+    /// The targets' variables, flat, laid out as the critic optimiser's parameters.
+    pub fn target_parameters(&self) -> &Tensor {
+        &self.target_parameters
     }
 
     /// The critics' estimate the actor climbs: their minimum where every target takes all of

@@ -40,6 +40,8 @@ pub mod learning;
 #[cfg(feature = "torch")]
 pub mod memory;
 #[cfg(feature = "torch")]
+mod mlp_sac;
+#[cfg(feature = "torch")]
 pub mod model;
 #[cfg(feature = "torch")]
 pub mod phases;

@@ -9,6 +9,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::learner::{Learner, NetworkState, Networks, UpdateReport, ensemble_loss, minimum};
 use super::memory::{Batch, ReplayMemory};
+use super::mlp_sac::MlpSac;
 use super::model::{ObservationBatch, QCritic};
 use super::phases::PhaseClock;
 use crate::config::LearnerConfig;
@@ -17,6 +18,8 @@ use policy::InputShape;
 pub struct Sac {
     config: LearnerConfig,
     nets: Networks<QCritic>,
+    /// The update written out, where it applies and is asked for.
+    handwritten: Option<MlpSac>,
 }
 
 impl Sac {
@@ -30,7 +33,15 @@ impl Sac {
         let nets = Networks::new(&architecture, action_dim, &config, device, |path| {
             QCritic::new(path, &architecture, action_dim as i64)
         })?;
-        Ok(Self { config, nets })
+        let handwritten = config
+            .handwritten_update
+            .then(|| MlpSac::new(&nets, &architecture, action_dim).ok())
+            .flatten();
+        Ok(Self {
+            config,
+            nets,
+            handwritten,
+        })
     }
 
     pub fn device(&self) -> Device {
@@ -57,6 +68,9 @@ impl Sac {
         rng: &mut ChaCha8Rng,
         clock: &mut PhaseClock,
     ) -> UpdateReport {
+        if let Some(handwritten) = &self.handwritten {
+            return handwritten.update(&mut self.nets, &self.config, batch, rng, clock);
+        }
         let nets = &mut self.nets;
         let alpha = nets.entropy.alpha();
         let c = &self.config;
