@@ -42,7 +42,6 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
     // SAC's MLP update runs hand-written (learn/src/mlp_sac.rs); "sac-autograd" is the same
     // update through libtorch's autograd, for comparison.
     for (name, algorithm, space, updates, (critics, target_critics), handwritten_update) in [
-        ("sac", Algorithm::Sac, lidar.clone(), updates, twin, true),
         (
             "sac-autograd",
             Algorithm::Sac,
@@ -51,6 +50,7 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
             twin,
             false,
         ),
+        ("sac", Algorithm::Sac, lidar.clone(), updates, twin, true),
         ("redq", Algorithm::Sac, lidar, updates, redq, true),
         ("dcac", Algorithm::Dcac, delayed, updates, twin, true),
         ("sac-cnn", Algorithm::Sac, images, cnn_updates, twin, true),
@@ -91,26 +91,39 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
         for _ in 0..updates.min(20) {
             learner.update(&memory, &mut rng);
         }
-        let started = Instant::now();
-        for _ in 0..updates {
-            learner.update(&memory, &mut rng);
-        }
-        let per_second = updates as f64 / started.elapsed().as_secs_f64();
         let window = if algorithm == Algorithm::Dcac {
             WINDOW
         } else {
             1
         };
         // The update's matrix products alone (the MLP networks'; the CNN has its convolutions).
-        let floor = space.images.is_none().then(|| {
-            let products = update_products(
+        let products = space.images.is_none().then(|| {
+            update_products(
                 &learner_config,
                 space.float_len() as i64,
                 ACTION as i64,
                 window as i64,
-            );
+            )
+        });
+        // The updates and the floor's products take turns, in rounds, so that both see the
+        // same machine: a shared VM's speed drifts by a third within a minute.
+        const ROUNDS: usize = 10;
+        let (mut update_seconds, mut floor_seconds) = (0.0, 0.0);
+        for round in 0..ROUNDS {
+            let block = updates * (round + 1) / ROUNDS - updates * round / ROUNDS;
+            let started = Instant::now();
+            for _ in 0..block {
+                learner.update(&memory, &mut rng);
+            }
+            update_seconds += started.elapsed().as_secs_f64();
+            if let Some(products) = &products {
+                floor_seconds += time_products(products, device, 2);
+            }
+        }
+        let per_second = updates as f64 / update_seconds;
+        let floor = products.map(|products| {
             let gigaflops = products.iter().map(Product::flops).sum::<f64>() / 1e9;
-            let seconds = time_products(&products, device, 20);
+            let seconds = floor_seconds / ROUNDS as f64;
             (1.0 / seconds, products.len(), gigaflops / seconds)
         });
         let mut clock = PhaseClock::on(device);
