@@ -172,8 +172,7 @@ impl Dense {
     }
 }
 
-/// Hidden layers, each followed by a ReLU, and the outputs of one forward pass through them
-/// (kept for the backward pass).
+/// Hidden layers, each followed by a ReLU.
 #[derive(Clone, Debug)]
 struct Hidden {
     layers: Vec<Dense>,
@@ -220,9 +219,9 @@ impl Hidden {
         }
     }
 
-    /// Back from g = ∂loss/∂(last output), consumed: the parameters' gradients into
-    /// `gradient` when there is one, and ∂loss/∂x for the input columns `input_columns` into
-    /// `dx` when asked.
+    /// Back from g = ∂loss/∂(last output), consumed, through the `outputs` of the forward pass
+    /// from `x`: the parameters' gradients into `gradient` when there is one, and ∂loss/∂x for
+    /// the columns of `input` into its buffer when asked.
     #[allow(clippy::too_many_arguments)]
     fn backward(
         &self,
