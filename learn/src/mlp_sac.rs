@@ -423,13 +423,12 @@ impl Actor {
         let scale = 1.0 / rows as f32;
         let mut d_mean = Vec::with_capacity(dq_da.len());
         let mut d_log_std = Vec::with_capacity(dq_da.len());
-        for i in 0..dq_da.len() {
-            let a = pass.action[i];
-            let du = scale * (alpha * 2.0 * a - dq_da[i] * (1.0 - a * a));
+        let steps = pass.action.iter().zip(&pass.raw_log_std).zip(&pass.noise);
+        for (((&a, &raw), &epsilon), &dq) in steps.zip(dq_da) {
+            let du = scale * (alpha * 2.0 * a - dq * (1.0 - a * a));
             d_mean.push(du);
-            let raw = pass.raw_log_std[i];
             d_log_std.push(if (LOG_STD_MIN..=LOG_STD_MAX).contains(&raw) {
-                du * raw.exp() * pass.noise[i] - scale * alpha
+                du * raw.exp() * epsilon - scale * alpha
             } else {
                 0.0
             });
