@@ -169,7 +169,7 @@ pub struct Networks<C> {
     /// The targets' variables, flat, in the order of the critic optimiser's.
     target_parameters: Tensor,
     /// M: how many target critics each target takes its minimum over.
-    pub target_critics: usize,
+    target_critics: usize,
     pub entropy: Entropy,
 }
 
@@ -257,11 +257,17 @@ impl<C> Networks<C> {
     /// them (SAC's clipped double Q), the ensemble's mean where targets take a random subset
     /// (REDQ, Alg. 1 line 10: (1/N) Σᵢ Q_φᵢ).
     pub fn actor_estimate(&self, estimates: Vec<Tensor>) -> Tensor {
-        if self.target_critics == self.critics.len() {
+        if self.actor_climbs_the_minimum() {
             minimum(estimates)
         } else {
             Tensor::stack(&estimates, 0).mean_dim(0, false, Kind::Float)
         }
+    }
+
+    /// Whether [`Networks::actor_estimate`] is the critics' minimum (SAC) rather than their
+    /// mean (REDQ).
+    pub fn actor_climbs_the_minimum(&self) -> bool {
+        self.target_critics == self.critics.len()
     }
 
     /// θ̄ ← τθ + (1 − τ)θ̄

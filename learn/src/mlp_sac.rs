@@ -692,7 +692,7 @@ impl MlpSac {
                     .expect("critics")
             })
             .collect();
-        let minimum = nets.target_critics == n;
+        let minimum = nets.actor_climbs_the_minimum();
         let estimate: Vec<f32> = (0..rows)
             .map(|b| match minimum {
                 true => passes[lowest[b]].q[b],
