@@ -11,6 +11,7 @@
 //! critics' and the actor's losses, written as the equations) over [`memory`] (`sample`) and
 //! [`model`] (the networks) with [`adam`] (the optimiser step).
 
+pub mod allocator;
 pub mod config;
 pub mod device;
 pub mod episode;
