@@ -123,16 +123,26 @@ impl Dense {
         &parameters[self.weight..self.weight + self.inputs * self.outputs]
     }
 
-    /// y = x·Wᵀ + b for `rows` rows of x.
-    fn forward(&self, parameters: &[f32], x: &[f32], rows: usize, y: &mut Vec<f32>) {
-        let bias = &parameters[self.bias..self.bias + self.outputs];
-        y.clear();
-        for _ in 0..rows {
-            y.extend_from_slice(bias);
-        }
+    /// y = f(x·Wᵀ + b) for `rows` rows of x: the product, then the bias and the activation f
+    /// in one pass over y.
+    fn forward(
+        &self,
+        parameters: &[f32],
+        x: &[f32],
+        rows: usize,
+        y: &mut Vec<f32>,
+        activation: impl Fn(f32) -> f32,
+    ) {
+        y.resize(rows * self.outputs, 0.0);
         let weight = Operand::transposed(self.weight(parameters), self.inputs);
-        let x = Operand::rows(x, self.inputs);
-        product(y, (rows, self.outputs, self.inputs), x, weight, true);
+        let x_rows = Operand::rows(x, self.inputs);
+        product(y, (rows, self.outputs, self.inputs), x_rows, weight, false);
+        let bias = &parameters[self.bias..self.bias + self.outputs];
+        for row in y.chunks_exact_mut(self.outputs) {
+            for (value, b) in row.iter_mut().zip(bias) {
+                *value = activation(*value + b);
+            }
+        }
     }
 
     /// ∂W = gᵀ·x and ∂b = Σ_rows g, for g = ∂loss/∂y, written into `gradient`.
@@ -211,29 +221,25 @@ impl Hidden {
         for (l, layer) in self.layers.iter().enumerate() {
             let (before, after) = outputs.split_at_mut(l);
             let input = before.last().map_or(x, Vec::as_slice);
-            let output = &mut after[0];
-            layer.forward(parameters, input, rows, output);
-            for value in output.iter_mut() {
-                *value = value.max(0.0);
-            }
+            layer.forward(parameters, input, rows, &mut after[0], |v| v.max(0.0));
         }
     }
 
-    /// Back from g = ∂loss/∂(last output), consumed, through the `outputs` of the forward pass
-    /// from `x`: the parameters' gradients into `gradient` when there is one, and ∂loss/∂x for
-    /// the columns of `input` into its buffer when asked.
+    /// Back from g = ∂loss/∂(last output) in `scratch.g`, overwritten, through the `outputs`
+    /// of the forward pass from `x`: the parameters' gradients into `gradient` when there is
+    /// one, and ∂loss/∂x for the columns of `input` into its buffer when asked.
     #[allow(clippy::too_many_arguments)]
     fn backward(
         &self,
         parameters: &[f32],
         x: &[f32],
         outputs: &[Vec<f32>],
-        mut g: Vec<f32>,
+        scratch: &mut Scratch,
         rows: usize,
         mut gradient: Option<&mut [f32]>,
         input: Option<(Range<usize>, &mut Vec<f32>)>,
     ) {
-        let mut below = Vec::new();
+        let Scratch { g, below, .. } = scratch;
         for (l, layer) in self.layers.iter().enumerate().rev() {
             // ReLU′: the gradient passes where the output is positive (a select, not a
             // branch: half the outputs are 0, and a branch would mispredict on each).
@@ -242,34 +248,45 @@ impl Hidden {
             }
             let layer_input = if l == 0 { x } else { &outputs[l - 1] };
             if let Some(gradient) = gradient.as_deref_mut() {
-                layer.parameter_gradients(layer_input, &g, rows, gradient);
+                layer.parameter_gradients(layer_input, g, rows, gradient);
             }
             if l > 0 {
-                layer.input_gradient(parameters, &g, rows, 0..layer.inputs, &mut below);
-                std::mem::swap(&mut g, &mut below);
+                layer.input_gradient(parameters, g, rows, 0..layer.inputs, below);
+                std::mem::swap(g, below);
             } else if let Some((columns, dx)) = input {
-                layer.input_gradient(parameters, &g, rows, columns, dx);
+                layer.input_gradient(parameters, g, rows, columns, dx);
                 return;
             }
         }
     }
 }
 
-/// ∂loss/∂h for a head y = h·Wᵀ + b given ∂loss/∂y: g·W, summed over the heads given.
-fn heads_input_gradient(parameters: &[f32], heads: &[(&Dense, &[f32])], rows: usize) -> Vec<f32> {
+/// ∂loss/∂h for a head y = h·Wᵀ + b given ∂loss/∂y: g·W, summed over the heads given, into
+/// `sum`.
+fn heads_input_gradient(
+    parameters: &[f32],
+    heads: &[(&Dense, &[f32])],
+    rows: usize,
+    sum: &mut Vec<f32>,
+) {
     let width = heads[0].0.inputs;
-    let mut sum = vec![0.0; rows * width];
-    for (head, g) in heads {
+    sum.resize(rows * width, 0.0);
+    for (k, (head, g)) in heads.iter().enumerate() {
         let weight = Operand::rows(head.weight(parameters), head.inputs);
-        product(
-            &mut sum,
-            (rows, width, head.outputs),
-            Operand::rows(g, head.outputs),
-            weight,
-            true,
-        );
+        let g = Operand::rows(g, head.outputs);
+        product(sum, (rows, width, head.outputs), g, weight, k > 0);
     }
-    sum
+}
+
+/// The buffers a backward pass works in, kept from one update to the next.
+#[derive(Default)]
+struct Scratch {
+    /// ∂loss/∂(a layer's output), then its input.
+    g: Vec<f32>,
+    below: Vec<f32>,
+    /// The actor's ∂J/∂μ and ∂J/∂log σ.
+    d_mean: Vec<f32>,
+    d_log_std: Vec<f32>,
 }
 
 /// A critic Q(s, a): hidden layers over [s, a] and one output, its offsets counted from the
@@ -292,14 +309,16 @@ struct CriticPass {
 }
 
 impl Critic {
-    /// Q(s, a) for the rows of `states` and `actions`, from this critic's own `parameters`.
+    /// Q(s, a) for the rows of `states` and `actions`, from this critic's own `parameters`,
+    /// into `pass`.
     fn forward(
         &self,
         parameters: &[f32],
         (states, actions): (&[f32], &[f32]),
         rows: usize,
-    ) -> CriticPass {
-        let mut pass = CriticPass::default();
+        pass: &mut CriticPass,
+    ) {
+        pass.input.clear();
         let action_width = actions.len() / rows;
         let pairs = states
             .chunks_exact(self.state_width)
@@ -311,17 +330,19 @@ impl Critic {
         self.hidden
             .forward(parameters, &pass.input, rows, &mut pass.outputs);
         let features = pass.outputs.last().expect("at least one hidden layer");
-        self.out.forward(parameters, features, rows, &mut pass.q);
-        pass
+        self.out
+            .forward(parameters, features, rows, &mut pass.q, |v| v);
     }
 
     /// Back from ∂loss/∂Q: the parameters' gradients into `gradient`, or ∂loss/∂a into `da`.
+    #[allow(clippy::too_many_arguments)]
     fn backward(
         &self,
         parameters: &[f32],
         pass: &CriticPass,
         dq: &[f32],
         rows: usize,
+        scratch: &mut Scratch,
         mut gradient: Option<&mut [f32]>,
         da: Option<&mut Vec<f32>>,
     ) {
@@ -329,14 +350,14 @@ impl Critic {
         if let Some(gradient) = gradient.as_deref_mut() {
             self.out.parameter_gradients(features, dq, rows, gradient);
         }
-        let g = heads_input_gradient(parameters, &[(&self.out, dq)], rows);
+        heads_input_gradient(parameters, &[(&self.out, dq)], rows, &mut scratch.g);
         let inputs = self.hidden.layers[0].inputs;
         let action_columns = da.map(|da| (self.state_width..inputs, da));
         self.hidden.backward(
             parameters,
             &pass.input,
             &pass.outputs,
-            g,
+            scratch,
             rows,
             gradient,
             action_columns,
@@ -354,8 +375,10 @@ struct Actor {
 
 /// One actor pass: the hidden outputs, the heads, the noise ε drawn, a = tanh(μ + σε) and
 /// log π(a|s) per row.
+#[derive(Default)]
 struct ActorPass {
     outputs: Vec<Vec<f32>>,
+    mean: Vec<f32>,
     /// log σ before the clamp.
     raw_log_std: Vec<f32>,
     noise: Vec<f32>,
@@ -371,38 +394,28 @@ fn softplus(x: f32) -> f32 {
 impl Actor {
     /// a = tanh(u), u = μ + σε, and log π(a|s) = Σ [log N(u; μ, σ) − log(1 − tanh²u)] with
     /// log(1 − tanh²u) = 2(log 2 − u − softplus(−2u))   (SAC, eq. 21; as `model::Actor::sample`)
-    fn sample(
-        &self,
-        parameters: &[f32],
-        states: &[f32],
-        rows: usize,
-        noise: Vec<f32>,
-    ) -> ActorPass {
-        let mut outputs = Vec::new();
-        self.hidden.forward(parameters, states, rows, &mut outputs);
-        let features = outputs.last().expect("at least one hidden layer");
-        let (mut mean, mut raw_log_std) = (Vec::new(), Vec::new());
-        self.mean.forward(parameters, features, rows, &mut mean);
+    /// The pass goes into `pass`, whose `noise` holds ε.
+    fn sample(&self, parameters: &[f32], states: &[f32], rows: usize, pass: &mut ActorPass) {
+        self.hidden
+            .forward(parameters, states, rows, &mut pass.outputs);
+        let features = pass.outputs.last().expect("at least one hidden layer");
+        self.mean
+            .forward(parameters, features, rows, &mut pass.mean, |v| v);
         self.log_std
-            .forward(parameters, features, rows, &mut raw_log_std);
+            .forward(parameters, features, rows, &mut pass.raw_log_std, |v| v);
         let width = self.mean.outputs;
         let half_log_two_pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
-        let mut action = Vec::with_capacity(rows * width);
-        let mut log_prob = vec![0.0; rows];
-        for (i, ((&mu, &raw), &epsilon)) in mean.iter().zip(&raw_log_std).zip(&noise).enumerate() {
+        pass.action.clear();
+        pass.log_prob.clear();
+        pass.log_prob.resize(rows, 0.0);
+        let heads = pass.mean.iter().zip(&pass.raw_log_std).zip(&pass.noise);
+        for (i, ((&mu, &raw), &epsilon)) in heads.enumerate() {
             let log_std = raw.clamp(LOG_STD_MIN, LOG_STD_MAX);
             let u = mu + log_std.exp() * epsilon;
             let gaussian = -0.5 * epsilon * epsilon - log_std - half_log_two_pi;
             let squash = 2.0 * (std::f32::consts::LN_2 - u - softplus(-2.0 * u));
-            log_prob[i / width] += gaussian - squash;
-            action.push(u.tanh());
-        }
-        ActorPass {
-            outputs,
-            raw_log_std,
-            noise,
-            action,
-            log_prob,
+            pass.log_prob[i / width] += gaussian - squash;
+            pass.action.push(u.tanh());
         }
     }
 
@@ -418,11 +431,18 @@ impl Actor {
         alpha: f32,
         dq_da: &[f32],
         rows: usize,
+        scratch: &mut Scratch,
         gradient: &mut [f32],
     ) {
         let scale = 1.0 / rows as f32;
-        let mut d_mean = Vec::with_capacity(dq_da.len());
-        let mut d_log_std = Vec::with_capacity(dq_da.len());
+        let Scratch {
+            g,
+            d_mean,
+            d_log_std,
+            ..
+        } = &mut *scratch;
+        d_mean.clear();
+        d_log_std.clear();
         let steps = pass.action.iter().zip(&pass.raw_log_std).zip(&pass.noise);
         for (((&a, &raw), &epsilon), &dq) in steps.zip(dq_da) {
             let du = scale * (alpha * 2.0 * a - dq * (1.0 - a * a));
@@ -435,16 +455,16 @@ impl Actor {
         }
         let features = pass.outputs.last().expect("at least one hidden layer");
         self.mean
-            .parameter_gradients(features, &d_mean, rows, gradient);
+            .parameter_gradients(features, d_mean, rows, gradient);
         self.log_std
-            .parameter_gradients(features, &d_log_std, rows, gradient);
+            .parameter_gradients(features, d_log_std, rows, gradient);
         let heads = [(&self.mean, &d_mean[..]), (&self.log_std, &d_log_std[..])];
-        let g = heads_input_gradient(parameters, &heads, rows);
+        heads_input_gradient(parameters, &heads, rows, g);
         self.hidden.backward(
             parameters,
             states,
             &pass.outputs,
-            g,
+            scratch,
             rows,
             Some(gradient),
             None,
@@ -511,6 +531,40 @@ fn regression(residual: f32, huber_delta: Option<f32>) -> (f32, f32) {
 pub struct MlpSac {
     actor: Actor,
     critics: Vec<Critic>,
+    /// Every buffer an update fills, kept for the next: an update allocates nothing, and
+    /// writes each value it reads first.
+    workspace: Workspace,
+}
+
+/// The passes, scratch and gradients of one update.
+struct Workspace {
+    /// π's pass over s′ (the target's a′) and over s (the actor's ã).
+    next: ActorPass,
+    policy: ActorPass,
+    /// Each critic's pass: over (s′, a′) for the target, then over (s, a) and (s, ã).
+    target_passes: Vec<CriticPass>,
+    passes: Vec<CriticPass>,
+    scratch: Scratch,
+    /// min_j Q̄_j(s′, a′), y, ∂J_Q/∂Q, the actor's q and ∂q/∂Q_j, ∂q/∂ã and one critic's part.
+    next_q: Vec<f32>,
+    target: Vec<f32>,
+    dq: Vec<f32>,
+    lowest: Vec<usize>,
+    estimate: Vec<f32>,
+    weights: Vec<f32>,
+    dq_da: Vec<f32>,
+    da: Vec<f32>,
+    /// The flat gradients handed to the optimisers (every value written each update).
+    critic_gradient: Tensor,
+    actor_gradient: Tensor,
+}
+
+/// The parameters `layers` hold, weights and biases.
+fn parameter_count<'a>(layers: impl IntoIterator<Item = &'a Dense>) -> usize {
+    layers
+        .into_iter()
+        .map(|layer| layer.inputs * layer.outputs + layer.outputs)
+        .sum()
 }
 
 impl MlpSac {
@@ -546,7 +600,7 @@ impl MlpSac {
             log_std: Dense::new(&offsets, "actor.log_std", width, action_dim),
         };
         let layout = nets.critic_optimizer.layout();
-        let critics = (1..=nets.critics.len())
+        let critics: Vec<Critic> = (1..=nets.critics.len())
             .map(|i| {
                 let prefix = format!("critic.q{i}");
                 let own: Vec<_> = layout
@@ -578,24 +632,71 @@ impl MlpSac {
                 }
             })
             .collect();
-        Ok(Self { actor, critics })
+        // The gradients are written layer by layer and never cleared: each parameter must be
+        // a layer's.
+        let actor_layers = actor
+            .hidden
+            .layers
+            .iter()
+            .chain([&actor.mean, &actor.log_std]);
+        let critic_layers = critics
+            .iter()
+            .flat_map(|q| q.hidden.layers.iter().chain([&q.out]));
+        let (actor_length, critic_length) = (
+            nets.actor_optimizer.parameters().numel(),
+            nets.critic_optimizer.parameters().numel(),
+        );
+        if parameter_count(actor_layers) != actor_length
+            || parameter_count(critic_layers) != critic_length
+        {
+            return Err("its networks hold only dense layers");
+        }
+        let passes = || (0..critics.len()).map(|_| CriticPass::default()).collect();
+        let workspace = Workspace {
+            next: ActorPass::default(),
+            policy: ActorPass::default(),
+            target_passes: passes(),
+            passes: passes(),
+            scratch: Scratch::default(),
+            next_q: Vec::new(),
+            target: Vec::new(),
+            dq: Vec::new(),
+            lowest: Vec::new(),
+            estimate: Vec::new(),
+            weights: Vec::new(),
+            dq_da: Vec::new(),
+            da: Vec::new(),
+            critic_gradient: zeros(critic_length),
+            actor_gradient: zeros(actor_length),
+        };
+        Ok(Self {
+            actor,
+            critics,
+            workspace,
+        })
     }
 
     /// One update of [`crate::sac::Sac::update_on`], the same equations and the same random
     /// draws (the noise from libtorch's generator in the same order, REDQ's subset from `rng`).
     pub fn update(
-        &self,
+        &mut self,
         nets: &mut Networks<QCritic>,
         c: &LearnerConfig,
         batch: &Batch,
         rng: &mut ChaCha8Rng,
         clock: &mut PhaseClock,
     ) -> UpdateReport {
+        let Self {
+            actor,
+            critics,
+            workspace: w,
+        } = self;
         let rows = batch.rewards.size()[0] as usize;
-        let action_width = self.actor.mean.outputs;
-        let noise = || {
+        let action_width = actor.mean.outputs;
+        let draw_noise = |noise: &mut Vec<f32>| {
             let shape = [rows as i64, action_width as i64];
-            floats(&Tensor::randn(shape, (Kind::Float, Device::Cpu))).to_vec()
+            noise.clear();
+            noise.extend_from_slice(floats(&Tensor::randn(shape, (Kind::Float, Device::Cpu))));
         };
         let alpha = nets.entropy.alpha().double_value(&[0]) as f32;
         let contiguous = |t: &Tensor| t.contiguous();
@@ -613,139 +714,119 @@ impl MlpSac {
         let (gamma, reward_scale) = (c.gamma as f32, c.reward_scale as f32);
 
         // y = s·r + γ(1 − d)(min_{j∈M} Q̄_j(s′, a′) − α log π(a′|s′)), a′ ~ π(·|s′)   (eq. 3, 5)
-        let next = self.actor.sample(
-            floats(nets.actor_optimizer.parameters()),
-            next_states,
-            rows,
-            noise(),
-        );
+        draw_noise(&mut w.next.noise);
+        let actor_parameters = floats(nets.actor_optimizer.parameters());
+        actor.sample(actor_parameters, next_states, rows, &mut w.next);
         let target_parameters = floats(nets.target_parameters());
-        let next_q = nets
-            .target_indices(rng)
-            .into_iter()
-            .map(|j| {
-                let critic = &self.critics[j];
-                critic
-                    .forward(
-                        &target_parameters[critic.range.clone()],
-                        (next_states, &next.action),
-                        rows,
-                    )
-                    .q
-            })
-            .reduce(|low, q| low.iter().zip(&q).map(|(a, b)| a.min(*b)).collect())
-            .expect("at least one target critic");
+        w.next_q.clear();
+        w.next_q.resize(rows, f32::INFINITY);
+        for j in nets.target_indices(rng) {
+            let (critic, pass) = (&critics[j], &mut w.target_passes[j]);
+            let own = &target_parameters[critic.range.clone()];
+            critic.forward(own, (next_states, &w.next.action), rows, pass);
+            for (low, &q) in w.next_q.iter_mut().zip(&pass.q) {
+                *low = low.min(q);
+            }
+        }
         let (rewards, terminals) = (floats(&rewards), floats(&terminals));
-        let target: Vec<f32> = (0..rows)
-            .map(|b| {
-                let (r, d) = (rewards[b], terminals[b]);
-                reward_scale * r + gamma * (1.0 - d) * (next_q[b] - alpha * next.log_prob[b])
-            })
-            .collect();
+        w.target.clear();
+        w.target.extend((0..rows).map(|b| {
+            let (r, d) = (rewards[b], terminals[b]);
+            reward_scale * r + gamma * (1.0 - d) * (w.next_q[b] - alpha * w.next.log_prob[b])
+        }));
         clock.lap("target");
 
         // J_Q = Σ_j ½ E[(Q_j(s, a) − y)²]   (eq. 5; Huber's loss with `huber_delta`)
         let huber = c.huber_delta.map(|delta| delta as f32);
         let parameters = floats(nets.critic_optimizer.parameters());
-        let mut gradient_tensor = zeros(parameters.len());
-        let gradient = floats_mut(&mut gradient_tensor);
-        let ranges: Vec<_> = self.critics.iter().map(|q| q.range.clone()).collect();
+        let gradient = floats_mut(&mut w.critic_gradient);
+        let ranges: Vec<_> = critics.iter().map(|q| q.range.clone()).collect();
         let mut critic_loss = 0.0;
-        for (critic, gradient) in self.critics.iter().zip(split_ranges(gradient, &ranges)) {
+        let each_critic = critics.iter().zip(&mut w.passes);
+        for ((critic, pass), gradient) in each_critic.zip(split_ranges(gradient, &ranges)) {
             let own = &parameters[critic.range.clone()];
-            let pass = critic.forward(own, (states, actions), rows);
-            let mut dq = Vec::with_capacity(rows);
-            for (q, y) in pass.q.iter().zip(&target) {
+            critic.forward(own, (states, actions), rows, pass);
+            w.dq.clear();
+            for (q, y) in pass.q.iter().zip(&w.target) {
                 let (loss, slope) = regression(q - y, huber);
                 critic_loss += f64::from(loss) / rows as f64;
-                dq.push(slope / rows as f32);
+                w.dq.push(slope / rows as f32);
             }
-            critic.backward(own, &pass, &dq, rows, Some(gradient), None);
+            critic.backward(own, pass, &w.dq, rows, &mut w.scratch, Some(gradient), None);
         }
         clock.lap("critics");
-        nets.critic_optimizer.step(gradient_tensor);
+        nets.critic_optimizer
+            .step(w.critic_gradient.shallow_clone());
         clock.lap("critic Adam");
 
         // J_π = E[α log π(ã|s) − min_j Q_j(s, ã)], ã ~ π(·|s) reparameterised   (eq. 7;
         // REDQ: the mean of the N critics instead of the minimum)
+        draw_noise(&mut w.policy.noise);
         let actor_parameters = floats(nets.actor_optimizer.parameters());
-        let policy = self.actor.sample(actor_parameters, states, rows, noise());
+        actor.sample(actor_parameters, states, rows, &mut w.policy);
         let parameters = floats(nets.critic_optimizer.parameters());
-        let passes: Vec<CriticPass> = self
-            .critics
-            .iter()
-            .map(|critic| {
-                critic.forward(
-                    &parameters[critic.range.clone()],
-                    (states, &policy.action),
-                    rows,
-                )
-            })
-            .collect();
+        for (critic, pass) in critics.iter().zip(&mut w.passes) {
+            let own = &parameters[critic.range.clone()];
+            critic.forward(own, (states, &w.policy.action), rows, pass);
+        }
         // q_b and ∂q_b/∂Q_jb: the lowest critic's Q and 1 for it (SAC), or the mean and 1/N
         // for each (REDQ).
+        let passes = &w.passes;
         let n = passes.len();
-        let lowest: Vec<usize> = (0..rows)
-            .map(|b| {
-                (0..n)
-                    .min_by(|&i, &j| passes[i].q[b].total_cmp(&passes[j].q[b]))
-                    .expect("critics")
-            })
-            .collect();
+        w.lowest.clear();
+        w.lowest.extend((0..rows).map(|b| {
+            (0..n)
+                .min_by(|&i, &j| passes[i].q[b].total_cmp(&passes[j].q[b]))
+                .expect("critics")
+        }));
         let minimum = nets.actor_climbs_the_minimum();
-        let estimate: Vec<f32> = (0..rows)
-            .map(|b| match minimum {
-                true => passes[lowest[b]].q[b],
-                false => passes.iter().map(|pass| pass.q[b]).sum::<f32>() / n as f32,
-            })
-            .collect();
-        let mut dq_da = vec![0.0; rows * action_width];
-        let mut da = Vec::new();
-        for (j, (critic, pass)) in self.critics.iter().zip(&passes).enumerate() {
-            let weights: Vec<f32> = (0..rows)
-                .map(|b| match minimum {
-                    true => f32::from(u8::from(lowest[b] == j)),
-                    false => 1.0 / n as f32,
-                })
-                .collect();
-            critic.backward(
-                &parameters[critic.range.clone()],
-                pass,
-                &weights,
-                rows,
-                None,
-                Some(&mut da),
-            );
-            for (sum, d) in dq_da.iter_mut().zip(&da) {
+        w.estimate.clear();
+        w.estimate.extend((0..rows).map(|b| match minimum {
+            true => passes[w.lowest[b]].q[b],
+            false => passes.iter().map(|pass| pass.q[b]).sum::<f32>() / n as f32,
+        }));
+        w.dq_da.clear();
+        w.dq_da.resize(rows * action_width, 0.0);
+        for (j, (critic, pass)) in critics.iter().zip(passes).enumerate() {
+            w.weights.clear();
+            w.weights.extend((0..rows).map(|b| match minimum {
+                true => f32::from(u8::from(w.lowest[b] == j)),
+                false => 1.0 / n as f32,
+            }));
+            let own = &parameters[critic.range.clone()];
+            let da = Some(&mut w.da);
+            critic.backward(own, pass, &w.weights, rows, &mut w.scratch, None, da);
+            for (sum, d) in w.dq_da.iter_mut().zip(&w.da) {
                 *sum += d;
             }
         }
-        let mut gradient = zeros(actor_parameters.len());
-        self.actor.backward(
+        actor.backward(
             actor_parameters,
             states,
-            &policy,
+            &w.policy,
             alpha,
-            &dq_da,
+            &w.dq_da,
             rows,
-            floats_mut(&mut gradient),
+            &mut w.scratch,
+            floats_mut(&mut w.actor_gradient),
         );
         let actor_loss = (0..rows)
-            .map(|b| f64::from(alpha * policy.log_prob[b] - estimate[b]))
+            .map(|b| f64::from(alpha * w.policy.log_prob[b] - w.estimate[b]))
             .sum::<f64>()
             / rows as f64;
         clock.lap("actor");
-        nets.actor_optimizer.step(gradient);
+        nets.actor_optimizer.step(w.actor_gradient.shallow_clone());
         clock.lap("actor Adam");
-        let log_prob = Tensor::from_slice(&policy.log_prob);
+        let log_prob = Tensor::from_slice(&w.policy.log_prob);
         nets.entropy.update(&log_prob);
         nets.polyak(c.tau);
         clock.lap("α and Polyak");
+        let entropy = -w.policy.log_prob.iter().map(|&l| f64::from(l)).sum::<f64>() / rows as f64;
         UpdateReport {
             critic_loss,
             actor_loss,
             alpha: f64::from(alpha),
-            entropy: -policy.log_prob.iter().map(|&l| f64::from(l)).sum::<f64>() / rows as f64,
+            entropy,
         }
     }
 }

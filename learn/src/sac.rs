@@ -68,7 +68,7 @@ impl Sac {
         rng: &mut ChaCha8Rng,
         clock: &mut PhaseClock,
     ) -> UpdateReport {
-        if let Some(handwritten) = &self.handwritten {
+        if let Some(handwritten) = &mut self.handwritten {
             return handwritten.update(&mut self.nets, &self.config, batch, rng, clock);
         }
         let nets = &mut self.nets;
