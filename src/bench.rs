@@ -58,9 +58,28 @@ pub struct BenchArgs {
     /// Updates timed by --learn.
     #[arg(long, default_value_t = 500)]
     updates: usize,
+    /// Which updates --learn times (default all): one alone times a lone learner in a fresh
+    /// process.
+    #[arg(long = "update", value_enum, value_delimiter = ',')]
+    update_kinds: Vec<UpdateKind>,
     /// One JSON object per result.
     #[arg(long)]
     json: bool,
+}
+
+/// The updates `--learn` times, in its order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum UpdateKind {
+    /// SAC's MLP update through libtorch's autograd (`handwritten_update = false`).
+    SacAutograd,
+    /// SAC's MLP update, hand-written.
+    Sac,
+    /// REDQ: 10 critics, a random 2 in each target.
+    Redq,
+    /// DCAC, K = 4.
+    Dcac,
+    /// SAC with the image CNN.
+    SacCnn,
 }
 
 pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
@@ -80,7 +99,7 @@ pub fn run(args: BenchArgs, config: &Config) -> anyhow::Result<()> {
     }
     if args.learn {
         #[cfg(feature = "torch")]
-        crate::bench_learn::run(config, args.updates, args.json)?;
+        crate::bench_learn::run(config, args.updates, &args.update_kinds, args.json)?;
         #[cfg(not(feature = "torch"))]
         return Err(crate::no_torch::needs_libtorch("bench --learn"));
     }

@@ -6,6 +6,7 @@ use std::collections::HashMap;
 use std::time::Instant;
 
 use anyhow::Context;
+use clap::ValueEnum;
 use env::{Delays, ImageShape, Observation, ObservationSpace};
 use learn::{Algorithm, LearnerConfig, PhaseClock, ReplayMemory, Transition, build_learner};
 use policy::{InputShape, Policy, PolicyShape, Weights};
@@ -13,10 +14,17 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
+use crate::bench::UpdateKind;
 use crate::bench_floor::{Product, time_products, update_products};
 use crate::config::Config;
 
-pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
+/// Times the updates of `kinds` (every kind when empty).
+pub fn run(
+    config: &Config,
+    updates: usize,
+    kinds: &[UpdateKind],
+    json: bool,
+) -> anyhow::Result<()> {
     const ACTION: usize = 3;
     const WINDOW: usize = 4;
     let device = config.device.resolve().context("choosing the device")?;
@@ -41,20 +49,47 @@ pub fn run(config: &Config, updates: usize, json: bool) -> anyhow::Result<()> {
     let (twin, redq) = ((2, 2), (10, 2));
     // SAC's MLP update runs hand-written (learn/src/mlp_sac.rs); "sac-autograd" is the same
     // update through libtorch's autograd, for comparison.
-    for (name, algorithm, space, updates, (critics, target_critics), handwritten_update) in [
+    let rows = [
         (
-            "sac-autograd",
+            UpdateKind::SacAutograd,
             Algorithm::Sac,
             lidar.clone(),
             updates,
             twin,
             false,
         ),
-        ("sac", Algorithm::Sac, lidar.clone(), updates, twin, true),
-        ("redq", Algorithm::Sac, lidar, updates, redq, true),
-        ("dcac", Algorithm::Dcac, delayed, updates, twin, true),
-        ("sac-cnn", Algorithm::Sac, images, cnn_updates, twin, true),
-    ] {
+        (
+            UpdateKind::Sac,
+            Algorithm::Sac,
+            lidar.clone(),
+            updates,
+            twin,
+            true,
+        ),
+        (UpdateKind::Redq, Algorithm::Sac, lidar, updates, redq, true),
+        (
+            UpdateKind::Dcac,
+            Algorithm::Dcac,
+            delayed,
+            updates,
+            twin,
+            true,
+        ),
+        (
+            UpdateKind::SacCnn,
+            Algorithm::Sac,
+            images,
+            cnn_updates,
+            twin,
+            true,
+        ),
+    ];
+    for (kind, algorithm, space, updates, (critics, target_critics), handwritten_update) in rows {
+        if !kinds.is_empty() && !kinds.contains(&kind) {
+            continue;
+        }
+        let name = kind.to_possible_value().expect("every kind named");
+        let name = name.get_name();
         tch::manual_seed(config.seed as i64);
         let learner_config = LearnerConfig {
             algorithm,
