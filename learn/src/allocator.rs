@@ -1,7 +1,7 @@
 //! The C allocator's settings for learning. An update frees and allocates the same few
 //! megabytes of activations, gradients and libtorch temporaries every time; glibc's malloc by
 //! default serves blocks over 128 KiB from fresh `mmap`s and gives freed memory at the heap's
-//! top back to the OS, so each update page-faults its buffers in again — measured at about 540
+//! top back to the OS, so each update page-faults its buffers in again — measured at about 480
 //! faults an update, and up to a third of a SAC update's time (docs/learning.md, *Update
 //! speed*). Keeping freed memory for reuse removes that.
 
