@@ -98,7 +98,7 @@ use {train::TrainArgs, trainer::TrainerArgs};
 
 fn main() -> anyhow::Result<()> {
     // Updates reuse the memory they free instead of faulting it in again (learn::allocator).
-    learn::allocator::keep_freed_memory();
+    let _ = learn::allocator::keep_freed_memory();
     // Window sizes and captured pixels in physical pixels, whatever the desktop's scaling.
     #[cfg(windows)]
     capture::gdi::declare_dpi_awareness();

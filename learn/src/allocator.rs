@@ -5,10 +5,12 @@
 //! faults an update, and up to a third of a SAC update's time (docs/learning.md, *Update
 //! speed*). Keeping freed memory for reuse removes that.
 
-/// Keeps the memory an update frees for the next one: blocks up to 32 MiB (glibc's largest
-/// threshold) come from the heap, and up to 256 MiB of free heap stay mapped. Process-wide and
-/// idempotent; call it once before learning. Elsewhere than glibc it does nothing.
-pub fn keep_freed_memory() {
+/// Keeps the memory an update frees for the next one: blocks up to 32 MiB (an update's largest
+/// buffer is a few hundred KiB; the replay memory's arrays, far larger, still get their own
+/// mappings) come from the heap, and up to 256 MiB of free heap stay mapped. Process-wide and
+/// idempotent; call it once before learning. Whether glibc took the settings (elsewhere than
+/// glibc there is nothing to set: false).
+pub fn keep_freed_memory() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         const MMAP_THRESHOLD: libc::c_int = 32 << 20;
@@ -22,5 +24,8 @@ pub fn keep_freed_memory() {
         if !set {
             tracing::warn!("glibc refused the allocator settings: updates may page-fault");
         }
+        set
     }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    false
 }
