@@ -531,8 +531,8 @@ fn regression(residual: f32, huber_delta: Option<f32>) -> (f32, f32) {
 pub struct MlpSac {
     actor: Actor,
     critics: Vec<Critic>,
-    /// Every buffer an update fills, kept for the next: an update allocates nothing, and
-    /// writes each value it reads first.
+    /// Every buffer an update fills, kept for the next: an update allocates none of them (only
+    /// a few index vectors and libtorch's noise draws), and writes each value it reads first.
     workspace: Workspace,
 }
 
