@@ -49,22 +49,26 @@ impl std::str::FromStr for Algorithm {
     }
 }
 
-/// `[learner]` in the config; defaults are the DCAC paper's except the entropy
-/// coefficient, fixed at 0.01. The paper's α = 1 suits its MuJoCo rewards, while a racing step
-/// earns about 0.15 (0.75 scaled). A learned α (from 0.2, target entropy −3) let the entropy
-/// fall to −8 and then pushed α up until each step's soft reward α·H + s·r turned negative:
-/// ending the episode became the best move, and the car learned to stop (two seeded runs,
-/// 20–30k steps in). With α fixed at 0.01 a step is always worth driving. The learning rate is
-/// 1e-4, not 3e-4: at 3e-4 the critics' error grew with every finish (the 500 of a scaled
-/// finish bonus) and the policy collapsed within 14k steps; at 1e-4 it got further first.
+/// `[learner]` in the config; defaults are the DCAC paper's except these, each measured on
+/// `classic` (docs/experiments/stability.md). The entropy coefficient is fixed at 0.01: the
+/// paper's α = 1 suits its MuJoCo rewards, while a racing step earns about 0.15 (0.75 scaled),
+/// and a learned α let the entropy fall to −8 and then pushed α up until each step's soft
+/// reward α·H + s·r turned negative, where ending the episode is the best move. The critics
+/// learn at 1e-4 (at 3e-4 their error grew with every finish bonus and the policy collapsed
+/// within 14k steps) and the actor five times slower (two time scales: it follows the critics'
+/// average instead of each update's error). γ = 0.98 and τ = 0.002 slow the critics'
+/// overestimation through bootstrapping, which made a lapping car stop: with the paper's
+/// 0.99 and 0.005 one seed in three stopped; with these, four seeds of five kept every later
+/// evaluation lap over 60,000 steps.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
     pub algorithm: Algorithm,
     /// Adam's step size for the critics, and for the actor unless `actor_learning_rate`.
     pub learning_rate: f64,
-    /// The actor's step size where it should differ (two time scales: an actor slower than
-    /// its critics follows their average instead of each update's error).
+    /// The actor's step size where it is set; by default `learning_rate / 5` (two time
+    /// scales: an actor slower than its critics follows their average instead of each
+    /// update's error). [`LearnerConfig::actor_step_size`] is the one in use.
     pub actor_learning_rate: Option<f64>,
     /// Discount γ.
     pub gamma: f64,
@@ -105,7 +109,16 @@ pub struct LearnerConfig {
     pub handwritten_update: bool,
 }
 
+/// How many times slower than its critics the actor learns unless `actor_learning_rate` says.
+pub const ACTOR_SLOWDOWN: f64 = 5.0;
+
 impl LearnerConfig {
+    /// The actor's Adam step size: `actor_learning_rate`, else `learning_rate / ACTOR_SLOWDOWN`.
+    pub fn actor_step_size(&self) -> f64 {
+        self.actor_learning_rate
+            .unwrap_or(self.learning_rate / ACTOR_SLOWDOWN)
+    }
+
     /// The algorithm, and the critics where they are not its twins: "SAC", "SAC with 10
     /// critics (a random 2 in each target: REDQ)".
     pub fn describe(&self) -> String {
@@ -172,8 +185,8 @@ impl Default for LearnerConfig {
             algorithm: Algorithm::Sac,
             learning_rate: 1e-4,
             actor_learning_rate: None,
-            gamma: 0.99,
-            tau: 0.005,
+            gamma: 0.98,
+            tau: 0.002,
             reward_scale: 5.0,
             alpha: 0.01,
             learn_alpha: false,
@@ -207,7 +220,8 @@ pub struct TrainConfig {
     pub updates_per_step: f64,
     /// Correlation ρ from one step to the next of the exploring policy's noise ε in
     /// a = tanh(μ + σε), in [0, 1): ε_t = ρ ε_{t−1} + √(1 − ρ²) z_t (each ε_t still standard
-    /// normal). 0 draws ε anew every step, as SAC does.
+    /// normal). 0 draws ε anew every step, as SAC does; 0.97 (a time constant of about 33
+    /// steps) gets a car going that white noise leaves stuck (docs/experiments/stopping.md).
     pub exploration_correlation: f64,
     /// Transitions the replay memory keeps.
     pub memory_size: usize,
@@ -273,7 +287,7 @@ impl Default for TrainConfig {
             steps: 60_000,
             start_steps: 5_000,
             updates_per_step: 1.0,
-            exploration_correlation: 0.0,
+            exploration_correlation: 0.97,
             memory_size: 1_000_000,
             eval_every: 5_000,
             eval_episodes: 5,

@@ -214,7 +214,7 @@ impl<C> Networks<C> {
             device,
             actor_optimizer: Adam::new(
                 &actor_store,
-                config.actor_learning_rate.unwrap_or(config.learning_rate),
+                config.actor_step_size(),
                 config.max_grad_norm,
             ),
             critic_optimizer,
@@ -412,7 +412,7 @@ mod tests {
     }
 
     #[test]
-    fn the_actor_takes_steps_of_its_own_learning_rate_where_one_is_set() {
+    fn the_actor_steps_at_a_fifth_of_the_critics_rate_or_at_its_own() {
         // Adam's first step moves every parameter by its learning rate (m̂/√v̂ = ±1).
         let first_step = |networks: &mut Networks<Tensor>, actor: bool| {
             let optimizer = if actor {
@@ -443,8 +443,10 @@ mod tests {
         // Within 5 %: f32 parameters near 1 round each step by up to 6e-8.
         let close =
             |step: f64, learning_rate: f64| (step - learning_rate).abs() < 0.05 * learning_rate;
-        let mut shared = networks(None);
-        assert!(close(first_step(&mut shared, true), 1e-3));
+        let mut by_default = networks(None);
+        let actor_step = first_step(&mut by_default, true);
+        assert!(close(actor_step, 2e-4), "the actor stepped {actor_step:e}");
+        assert!(close(first_step(&mut by_default, false), 1e-3));
         let mut two_rates = networks(Some(1e-5));
         let actor_step = first_step(&mut two_rates, true);
         assert!(close(actor_step, 1e-5), "the actor stepped {actor_step:e}");

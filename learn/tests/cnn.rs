@@ -108,7 +108,9 @@ impl Env for BrightSide {
 fn small_cnn(algorithm: Algorithm) -> LearnerConfig {
     LearnerConfig {
         algorithm,
+        // One time scale: the frames' signal is learned within the test's few updates.
         learning_rate: 1e-3,
+        actor_learning_rate: Some(1e-3),
         hidden: vec![32],
         cnn: CnnShape {
             channels: vec![8, 16, 16],

@@ -45,7 +45,9 @@ fn dcac_swings_the_delayed_pendulum_up_within_10000_steps() {
     let env = delayed(1);
     let config = LearnerConfig {
         algorithm: Algorithm::Dcac,
+        // One time scale, as the pendulum was tuned.
         learning_rate: 1e-3,
+        actor_learning_rate: Some(1e-3),
         reward_scale: 1.0,
         alpha: 0.2,
         learn_alpha: true,

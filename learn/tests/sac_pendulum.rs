@@ -21,7 +21,9 @@ static TORCH_RNG: Mutex<()> = Mutex::new(());
 /// The pendulum's learner settings with these hidden layers.
 fn pendulum_config(hidden: Vec<i64>) -> LearnerConfig {
     LearnerConfig {
+        // One time scale: the pendulum's critics and actor learn at the same rate.
         learning_rate: 1e-3,
+        actor_learning_rate: Some(1e-3),
         reward_scale: 1.0,
         alpha: 0.2,
         learn_alpha: true,
