@@ -64,7 +64,7 @@ impl std::str::FromStr for Algorithm {
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
     pub algorithm: Algorithm,
-    /// Adam's step size for the critics, and for the actor unless `actor_learning_rate`.
+    /// Adam's step size for the critics (the actor's is a fifth of it unless `actor_learning_rate`).
     pub learning_rate: f64,
     /// The actor's step size where it is set; by default `learning_rate / 5` (two time
     /// scales: an actor slower than its critics follows their average instead of each
