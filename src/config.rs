@@ -257,6 +257,19 @@ mod tests {
     }
 
     #[test]
+    fn the_critics_loss_is_huber_s_at_10_inf_is_the_squared_error_and_0_is_refused() {
+        assert_eq!(Config::default().learner.huber_delta, 10.0);
+        let squared = Config::parse("[learner]\nhuber_delta = inf\n").unwrap();
+        assert_eq!(squared.learner.huber_delta, f64::INFINITY);
+        assert_eq!(Config::parse(&squared.to_toml()).unwrap(), squared);
+        let err = format!(
+            "{:#}",
+            Config::parse("[learner]\nhuber_delta = 0.0\n").unwrap_err()
+        );
+        assert!(err.contains("huber_delta"), "{err}");
+    }
+
+    #[test]
     fn unknown_nested_key_is_named() {
         let err = Config::parse("[lidar]\nbeam = 3\n").unwrap_err();
         assert!(

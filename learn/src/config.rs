@@ -93,10 +93,12 @@ pub struct LearnerConfig {
     pub critic_layer_norm: bool,
     /// Each gradient step's gradients are scaled down to this global L2 norm when above it.
     pub max_grad_norm: Option<f64>,
-    /// The critics' loss is Huber's with this δ (in scaled reward units) instead of the
-    /// squared error: a TD error beyond δ pulls with a constant force, so a finish bonus the
-    /// lidar cannot see coming does not dominate the critics' gradient.
-    pub huber_delta: Option<f64>,
+    /// The critics' loss is Huber's with this δ (in scaled reward units): the squared error
+    /// within δ, and beyond it a constant pull, so a finish bonus the lidar cannot see coming
+    /// does not dominate the critics' gradient. The default 10 lies above the everyday TD
+    /// errors (a step's scaled reward is about 1) and far below a finish bonus (500); `inf`
+    /// is the squared error everywhere.
+    pub huber_delta: f64,
     /// N, the critics learned side by side (2: SAC's and DCAC's twins; 10: REDQ's ensemble).
     pub critics: usize,
     /// M ≤ N, the critics each target takes its minimum over: all N, or — REDQ (Chen et al.
@@ -146,7 +148,7 @@ impl LearnerConfig {
         }
         let not_positive = |value: Option<f64>| value.is_some_and(|v| v.is_nan() || v <= 0.0);
         if not_positive(self.max_grad_norm)
-            || not_positive(self.huber_delta)
+            || not_positive(Some(self.huber_delta))
             || not_positive(self.actor_learning_rate)
         {
             return Err(ConfigError(
@@ -196,7 +198,7 @@ impl Default for LearnerConfig {
             batch_size: 256,
             critic_layer_norm: false,
             max_grad_norm: None,
-            huber_delta: None,
+            huber_delta: 10.0,
             critics: 2,
             target_critics: 2,
             handwritten_update: true,

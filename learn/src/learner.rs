@@ -138,7 +138,7 @@ pub fn minimum(estimates: Vec<Tensor>) -> Tensor {
 pub fn ensemble_loss(
     predictions: impl Iterator<Item = Tensor>,
     target: &Tensor,
-    huber_delta: Option<f64>,
+    huber_delta: f64,
 ) -> Tensor {
     predictions
         .map(|prediction| critic_loss(&prediction, target, huber_delta))
@@ -146,12 +146,13 @@ pub fn ensemble_loss(
         .expect("at least one critic")
 }
 
-/// A critic's regression loss: ½ E[(prediction − target)²], or E[Huber_δ(prediction − target)]
-/// (equal to it within δ, linear beyond).
-pub fn critic_loss(prediction: &Tensor, target: &Tensor, huber_delta: Option<f64>) -> Tensor {
-    match huber_delta {
-        None => 0.5 * (prediction - target).square().mean(Kind::Float),
-        Some(delta) => prediction.huber_loss(target, tch::Reduction::Mean, delta),
+/// A critic's regression loss: E[Huber_δ(prediction − target)] (½ E[(prediction − target)²]
+/// within δ, linear beyond), or ½ E[(prediction − target)²] for δ = ∞.
+pub fn critic_loss(prediction: &Tensor, target: &Tensor, huber_delta: f64) -> Tensor {
+    if huber_delta.is_finite() {
+        prediction.huber_loss(target, tch::Reduction::Mean, huber_delta)
+    } else {
+        0.5 * (prediction - target).square().mean(Kind::Float)
     }
 }
 
@@ -476,10 +477,10 @@ mod tests {
             critic_loss(&prediction, &Tensor::from_slice(&target), delta).double_value(&[])
         };
         // Errors 0.5 and 2: ½(0.25 + 4)/2 squared; within δ = 1 only the first is quadratic.
-        assert!((loss([0.5, 2.0], None) - 1.0625).abs() < 1e-6);
-        assert!((loss([0.5, 2.0], Some(1.0)) - (0.125 + 1.5) / 2.0).abs() < 1e-6);
+        assert!((loss([0.5, 2.0], f64::INFINITY) - 1.0625).abs() < 1e-6);
+        assert!((loss([0.5, 2.0], 1.0) - (0.125 + 1.5) / 2.0).abs() < 1e-6);
         // A finish bonus's error of 465 costs 465 − ½, not 108,112.
-        assert!((loss([465.0, 0.0], Some(1.0)) - 464.5 / 2.0).abs() < 1e-3);
-        assert_eq!(loss([0.5, 0.25], Some(1.0)), loss([0.5, 0.25], None));
+        assert!((loss([465.0, 0.0], 1.0) - 464.5 / 2.0).abs() < 1e-3);
+        assert_eq!(loss([0.5, 0.25], 1.0), loss([0.5, 0.25], f64::INFINITY));
     }
 }

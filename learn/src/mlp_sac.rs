@@ -516,14 +516,16 @@ fn split_ranges<'a>(buffer: &'a mut [f32], ranges: &[Range<usize>]) -> Vec<&'a m
 }
 
 /// A critic's regression loss and its derivative for one residual x = Q − y: ½x², or Huber's
-/// δ(|x| − ½δ) beyond δ (as `learner::critic_loss`), each to be averaged over the batch.
-fn regression(residual: f32, huber_delta: Option<f32>) -> (f32, f32) {
-    match huber_delta {
-        Some(delta) if residual.abs() >= delta => (
-            delta * (residual.abs() - 0.5 * delta),
-            delta * residual.signum(),
-        ),
-        _ => (0.5 * residual * residual, residual),
+/// δ(|x| − ½δ) beyond δ (as `learner::critic_loss`; δ = ∞ never is), each to be averaged
+/// over the batch.
+fn regression(residual: f32, huber_delta: f32) -> (f32, f32) {
+    if residual.abs() >= huber_delta {
+        (
+            huber_delta * (residual.abs() - 0.5 * huber_delta),
+            huber_delta * residual.signum(),
+        )
+    } else {
+        (0.5 * residual * residual, residual)
     }
 }
 
@@ -737,7 +739,7 @@ impl MlpSac {
         clock.lap("target");
 
         // J_Q = Σ_j ½ E[(Q_j(s, a) − y)²]   (eq. 5; Huber's loss with `huber_delta`)
-        let huber = c.huber_delta.map(|delta| delta as f32);
+        let huber = c.huber_delta as f32;
         let parameters = floats(nets.critic_optimizer.parameters());
         let gradient = floats_mut(&mut w.critic_gradient);
         let ranges: Vec<_> = critics.iter().map(|q| q.range.clone()).collect();

@@ -102,9 +102,16 @@ fn the_handwritten_update_is_libtorchs_step_for_step() {
     let cases = [
         ("twin critics", base.clone()),
         (
-            "Huber's loss, three unequal hidden layers",
+            "the squared loss",
             LearnerConfig {
-                huber_delta: Some(1.0),
+                huber_delta: f64::INFINITY,
+                ..base.clone()
+            },
+        ),
+        (
+            "Huber's loss at δ = 1, three unequal hidden layers",
+            LearnerConfig {
+                huber_delta: 1.0,
                 hidden: vec![40, 24, 16],
                 ..base.clone()
             },
