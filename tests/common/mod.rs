@@ -28,8 +28,8 @@ pub fn rtrl_on_cpu(config: &std::path::Path, args: &[&str]) -> Output {
 /// The config of an SAC policy trained in the synthetic env on the oval until it laps
 /// (small networks; the budget is what this takes with seed 1 on this project's machines,
 /// with the learner's values before the defaults of 23 December — one learning rate, γ 0.99,
-/// τ 0.005, white exploration noise, the squared critic loss — which lap here where today's slower actor and target
-/// had not lapped by 8,000 steps),
+/// τ 0.005, white exploration noise, the squared critic loss — which lap here where today's
+/// slower actor and target had not lapped by 8,000 steps),
 /// made to drive the `rtrl sim` window: through the keyboard's full-or-nothing controls, at
 /// the window's frame size (trained analog at 256×128 it finished 6 of 14 live laps; so, 8 of 8).
 pub const OVAL_TRAINING: &str = "seed = 1
