@@ -85,6 +85,11 @@ impl Adam {
         }
     }
 
+    /// Steps taken so far (restored with a checkpoint).
+    pub fn steps(&self) -> u64 {
+        self.steps as u64
+    }
+
     /// The parameters, flat, in name order.
     pub fn parameters(&self) -> &Tensor {
         &self.parameters

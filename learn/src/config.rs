@@ -72,8 +72,14 @@ pub struct LearnerConfig {
     pub actor_learning_rate: Option<f64>,
     /// Discount γ.
     pub gamma: f64,
-    /// Polyak rate τ of the target critics.
+    /// Polyak rate τ of the target critics (from the first update).
     pub tau: f64,
+    /// Where set, τ moves linearly from `tau` to this over the critic updates
+    /// `tau_anneal_updates`, and stays there: targets that follow fast while a run learns its
+    /// first laps and slowly once it keeps them.
+    pub tau_final: Option<f64>,
+    /// The first and last critic update of `tau_final`'s move.
+    pub tau_anneal_updates: [u64; 2],
     /// Rewards are multiplied by this before learning.
     pub reward_scale: f64,
     /// Entropy coefficient α; with `learn_alpha` its starting value.
@@ -121,6 +127,23 @@ impl LearnerConfig {
             .unwrap_or(self.learning_rate / ACTOR_SLOWDOWN)
     }
 
+    /// τ after `updates` critic updates: `tau`, moving linearly to `tau_final` (where set)
+    /// between the updates `tau_anneal_updates`.
+    pub fn target_rate(&self, updates: u64) -> f64 {
+        let Some(tau_final) = self.tau_final else {
+            return self.tau;
+        };
+        let [first, last] = self.tau_anneal_updates;
+        let progress = if updates >= last {
+            1.0
+        } else if updates <= first {
+            0.0
+        } else {
+            (updates - first) as f64 / (last - first) as f64
+        };
+        self.tau + (tau_final - self.tau) * progress
+    }
+
     /// The algorithm, and the critics where they are not its twins: "SAC", "SAC with 10
     /// critics (a random 2 in each target: REDQ)".
     pub fn describe(&self) -> String {
@@ -144,6 +167,17 @@ impl LearnerConfig {
             return Err(ConfigError(format!(
                 "[learner] gamma = {} and tau = {} must lie in [0, 1]",
                 self.gamma, self.tau
+            )));
+        }
+        let [first, last] = self.tau_anneal_updates;
+        if self
+            .tau_final
+            .is_some_and(|rate| !(0.0..=1.0).contains(&rate))
+            || first > last
+        {
+            return Err(ConfigError(format!(
+                "[learner] tau_final must lie in [0, 1] and tau_anneal_updates = [{first}, \
+                 {last}] must not end before it starts"
             )));
         }
         let not_positive = |value: Option<f64>| value.is_some_and(|v| v.is_nan() || v <= 0.0);
@@ -189,6 +223,8 @@ impl Default for LearnerConfig {
             actor_learning_rate: None,
             gamma: 0.98,
             tau: 0.002,
+            tau_final: None,
+            tau_anneal_updates: [5_000, 15_000],
             reward_scale: 5.0,
             alpha: 0.01,
             learn_alpha: false,
@@ -337,5 +373,45 @@ mod tests {
             ..twins
         };
         assert_eq!(ensemble.describe(), "DCAC with 4 critics");
+    }
+
+    #[test]
+    fn tau_moves_from_tau_to_tau_final_over_the_anneal_window_and_stays() {
+        let constant = LearnerConfig::default();
+        assert_eq!(constant.target_rate(0), 0.002);
+        assert_eq!(constant.target_rate(1_000_000), 0.002);
+        let annealed = LearnerConfig {
+            tau_final: Some(0.001),
+            tau_anneal_updates: [10_000, 20_000],
+            ..constant
+        };
+        let rate = |updates| annealed.target_rate(updates);
+        assert_eq!(rate(0), 0.002);
+        assert_eq!(rate(10_000), 0.002);
+        assert!((rate(15_000) - 0.0015).abs() < 1e-12, "{}", rate(15_000));
+        assert_eq!(rate(20_000), 0.001);
+        assert_eq!(rate(50_000), 0.001);
+        let switch = LearnerConfig {
+            tau_anneal_updates: [7, 7],
+            ..annealed.clone()
+        };
+        assert_eq!(
+            (switch.target_rate(6), switch.target_rate(7)),
+            (0.002, 0.001)
+        );
+        for bad in [
+            LearnerConfig {
+                tau_final: Some(1.5),
+                ..annealed.clone()
+            },
+            LearnerConfig {
+                tau_anneal_updates: [20_000, 10_000],
+                ..annealed.clone()
+            },
+        ] {
+            let error = bad.validate().unwrap_err().0;
+            assert!(error.contains("tau_final"), "{error}");
+        }
+        annealed.validate().unwrap();
     }
 }

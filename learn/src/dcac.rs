@@ -259,7 +259,7 @@ impl Dcac {
         clock.lap("actor Adam");
         let first_log_prob = log_probs.select(1, 0);
         nets.entropy.update(&first_log_prob);
-        nets.polyak(self.config.tau);
+        nets.polyak(&self.config);
         clock.lap("α and Polyak");
         UpdateReport {
             critic_loss: critic_loss.double_value(&[]),

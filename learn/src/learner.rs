@@ -271,8 +271,10 @@ impl<C> Networks<C> {
         self.target_critics == self.critics.len()
     }
 
-    /// θ̄ ← τθ + (1 − τ)θ̄
-    pub fn polyak(&mut self, tau: f64) {
+    /// θ̄ ← τθ + (1 − τ)θ̄, with τ after the critic updates made so far
+    /// ([`LearnerConfig::target_rate`]).
+    pub fn polyak(&mut self, config: &LearnerConfig) {
+        let tau = config.target_rate(self.critic_optimizer.steps());
         tch::no_grad(|| {
             let _ = self
                 .target_parameters
@@ -452,6 +454,37 @@ mod tests {
         let actor_step = first_step(&mut two_rates, true);
         assert!(close(actor_step, 1e-5), "the actor stepped {actor_step:e}");
         assert!(close(first_step(&mut two_rates, false), 1e-3));
+    }
+
+    #[test]
+    fn the_targets_follow_at_the_rate_the_critic_updates_so_far_give() {
+        // τ = 0 before the first critic update, 0.5 from it on.
+        let config = LearnerConfig {
+            hidden: vec![8],
+            learning_rate: 0.1,
+            tau: 0.0,
+            tau_final: Some(0.5),
+            tau_anneal_updates: [1, 1],
+            ..LearnerConfig::default()
+        };
+        let architecture = config.architecture(InputShape::floats(3));
+        let mut networks = Networks::new(&architecture, 1, &config, Device::Cpu, |path| {
+            path.var("weight", &[4], nn::Init::Const(1.0))
+        })
+        .unwrap();
+        let mean = |t: &Tensor| t.mean(None).double_value(&[]);
+        networks
+            .critic_optimizer
+            .step(networks.critic_optimizer.parameters().ones_like());
+        // Adam's first step: θ = 1 − 0.1 (m̂/√v̂ = 1); the target still at 1.
+        let critic = mean(networks.critic_optimizer.parameters());
+        assert!((critic - 0.9).abs() < 1e-6, "{critic}");
+        networks.polyak(&config);
+        let target = mean(networks.target_parameters());
+        assert!(
+            (target - 0.95).abs() < 1e-6,
+            "τ = 0.5 after one update: θ̄ = {target}"
+        );
     }
 
     #[test]

@@ -821,7 +821,7 @@ impl MlpSac {
         clock.lap("actor Adam");
         let log_prob = Tensor::from_slice(&w.policy.log_prob);
         nets.entropy.update(&log_prob);
-        nets.polyak(c.tau);
+        nets.polyak(c);
         clock.lap("α and Polyak");
         let entropy = -w.policy.log_prob.iter().map(|&l| f64::from(l)).sum::<f64>() / rows as f64;
         UpdateReport {

@@ -111,7 +111,7 @@ impl Sac {
         nets.actor_optimizer.step(gradients);
         clock.lap("actor Adam");
         nets.entropy.update(&log_prob);
-        nets.polyak(c.tau);
+        nets.polyak(c);
         clock.lap("α and Polyak");
         UpdateReport {
             critic_loss: critic_loss.double_value(&[]),
