@@ -59,7 +59,8 @@ impl std::str::FromStr for Algorithm {
 /// average instead of each update's error). γ = 0.98 and τ = 0.002 slow the critics'
 /// overestimation through bootstrapping, which made a lapping car stop: with the paper's
 /// 0.99 and 0.005 one seed in three stopped; with these, four seeds of five kept every later
-/// evaluation lap over 60,000 steps.
+/// evaluation lap over 60,000 steps, and with τ moving on to 0.001 between critic updates
+/// 5,000 and 15,000 (once the first laps are learnt) seven of seven.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
@@ -76,7 +77,7 @@ pub struct LearnerConfig {
     pub tau: f64,
     /// Where set, τ moves linearly from `tau` to this over the critic updates
     /// `tau_anneal_updates`, and stays there: targets that follow fast while a run learns its
-    /// first laps and slowly once it keeps them.
+    /// first laps and slowly once it keeps them. `tau_final = tau` keeps τ constant.
     pub tau_final: Option<f64>,
     /// The first and last critic update of `tau_final`'s move.
     pub tau_anneal_updates: [u64; 2],
@@ -223,7 +224,7 @@ impl Default for LearnerConfig {
             actor_learning_rate: None,
             gamma: 0.98,
             tau: 0.002,
-            tau_final: None,
+            tau_final: Some(0.001),
             tau_anneal_updates: [5_000, 15_000],
             reward_scale: 5.0,
             alpha: 0.01,
@@ -377,7 +378,13 @@ mod tests {
 
     #[test]
     fn tau_moves_from_tau_to_tau_final_over_the_anneal_window_and_stays() {
-        let constant = LearnerConfig::default();
+        let by_default = LearnerConfig::default();
+        assert_eq!(by_default.target_rate(5_000), 0.002);
+        assert_eq!(by_default.target_rate(15_000), 0.001);
+        let constant = LearnerConfig {
+            tau_final: None,
+            ..by_default
+        };
         assert_eq!(constant.target_rate(0), 0.002);
         assert_eq!(constant.target_rate(1_000_000), 0.002);
         let annealed = LearnerConfig {

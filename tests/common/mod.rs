@@ -40,6 +40,7 @@ actor_learning_rate = 0.0001
 huber_delta = inf
 gamma = 0.99
 tau = 0.005
+tau_final = 0.005
 [train]
 exploration_correlation = 0.0
 steps = 8000
