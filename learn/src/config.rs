@@ -26,6 +26,20 @@ pub enum Algorithm {
     Dcac,
 }
 
+/// Where the critic updates of `tau_anneal_updates` are counted from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AnnealOrigin {
+    /// The run's first update.
+    #[default]
+    Start,
+    /// The update at which the run first finished a lap, in training or in an evaluation
+    /// (τ stays `tau` until then): the targets slow down once finish bonuses are in play,
+    /// whenever that is. Measured: it kept fewer of classic's later laps than `Start`
+    /// (docs/experiments/stability.md).
+    FirstLap,
+}
+
 impl Algorithm {
     /// SAC, RTAC or DCAC.
     pub fn name(self) -> &'static str {
@@ -79,8 +93,11 @@ pub struct LearnerConfig {
     /// `tau_anneal_updates`, and stays there: targets that follow fast while a run learns its
     /// first laps and slowly once it keeps them. `tau_final = tau` keeps τ constant.
     pub tau_final: Option<f64>,
-    /// The first and last critic update of `tau_final`'s move.
+    /// The first and last critic update of `tau_final`'s move, counted from `tau_anneal_from`.
     pub tau_anneal_updates: [u64; 2],
+    /// `"start"`: the anneal's updates count from the run's first update; `"first-lap"`: from
+    /// its first finished lap (none yet: τ is `tau`).
+    pub tau_anneal_from: AnnealOrigin,
     /// Rewards are multiplied by this before learning.
     pub reward_scale: f64,
     /// Entropy coefficient α; with `learn_alpha` its starting value.
@@ -128,11 +145,17 @@ impl LearnerConfig {
             .unwrap_or(self.learning_rate / ACTOR_SLOWDOWN)
     }
 
-    /// τ after `updates` critic updates: `tau`, moving linearly to `tau_final` (where set)
-    /// between the updates `tau_anneal_updates`.
-    pub fn target_rate(&self, updates: u64) -> f64 {
+    /// τ after `updates` critic updates, `first_lap` of them made by the run's first finished
+    /// lap: `tau`, moving linearly to `tau_final` (where set) between the updates
+    /// `tau_anneal_updates` counted from `tau_anneal_from`.
+    pub fn target_rate(&self, updates: u64, first_lap: Option<u64>) -> f64 {
         let Some(tau_final) = self.tau_final else {
             return self.tau;
+        };
+        let updates = match (self.tau_anneal_from, first_lap) {
+            (AnnealOrigin::Start, _) => updates,
+            (AnnealOrigin::FirstLap, Some(first_lap)) => updates.saturating_sub(first_lap),
+            (AnnealOrigin::FirstLap, None) => return self.tau,
         };
         let [first, last] = self.tau_anneal_updates;
         let progress = if updates >= last {
@@ -226,6 +249,7 @@ impl Default for LearnerConfig {
             tau: 0.002,
             tau_final: Some(0.001),
             tau_anneal_updates: [5_000, 15_000],
+            tau_anneal_from: AnnealOrigin::Start,
             reward_scale: 5.0,
             alpha: 0.01,
             learn_alpha: false,
@@ -379,20 +403,21 @@ mod tests {
     #[test]
     fn tau_moves_from_tau_to_tau_final_over_the_anneal_window_and_stays() {
         let by_default = LearnerConfig::default();
-        assert_eq!(by_default.target_rate(5_000), 0.002);
-        assert_eq!(by_default.target_rate(15_000), 0.001);
+        assert_eq!(by_default.target_rate(5_000, None), 0.002);
+        assert_eq!(by_default.target_rate(15_000, None), 0.001);
         let constant = LearnerConfig {
             tau_final: None,
-            ..by_default
+            ..LearnerConfig::default()
         };
-        assert_eq!(constant.target_rate(0), 0.002);
-        assert_eq!(constant.target_rate(1_000_000), 0.002);
+        assert_eq!(constant.target_rate(0, None), 0.002);
+        assert_eq!(constant.target_rate(1_000_000, Some(0)), 0.002);
         let annealed = LearnerConfig {
             tau_final: Some(0.001),
             tau_anneal_updates: [10_000, 20_000],
+            tau_anneal_from: AnnealOrigin::Start,
             ..constant
         };
-        let rate = |updates| annealed.target_rate(updates);
+        let rate = |updates| annealed.target_rate(updates, None);
         assert_eq!(rate(0), 0.002);
         assert_eq!(rate(10_000), 0.002);
         assert!((rate(15_000) - 0.0015).abs() < 1e-12, "{}", rate(15_000));
@@ -403,7 +428,7 @@ mod tests {
             ..annealed.clone()
         };
         assert_eq!(
-            (switch.target_rate(6), switch.target_rate(7)),
+            (switch.target_rate(6, None), switch.target_rate(7, None)),
             (0.002, 0.001)
         );
         for bad in [
@@ -420,5 +445,24 @@ mod tests {
             assert!(error.contains("tau_final"), "{error}");
         }
         annealed.validate().unwrap();
+    }
+
+    #[test]
+    fn counted_from_the_first_lap_tau_waits_for_it_then_moves() {
+        let from_the_lap = LearnerConfig {
+            tau_anneal_updates: [0, 10_000],
+            tau_anneal_from: AnnealOrigin::FirstLap,
+            ..LearnerConfig::default()
+        };
+        let rate = |updates, first_lap| from_the_lap.target_rate(updates, first_lap);
+        assert_eq!(rate(50_000, None), 0.002, "no lap yet: τ stays");
+        assert_eq!(rate(7_000, Some(7_000)), 0.002);
+        assert!((rate(12_000, Some(7_000)) - 0.0015).abs() < 1e-12);
+        assert_eq!(rate(17_000, Some(7_000)), 0.001);
+        assert_eq!(rate(90_000, Some(7_000)), 0.001);
+        let parsed: LearnerConfig = toml::from_str("tau_anneal_from = \"first-lap\"").unwrap();
+        assert_eq!(parsed.tau_anneal_from, AnnealOrigin::FirstLap);
+        let typo = toml::from_str::<LearnerConfig>("tau_anneal_from = \"first_lap\"");
+        assert!(typo.unwrap_err().to_string().contains("first-lap"));
     }
 }

@@ -85,6 +85,9 @@ pub trait NetworkState {
     fn state(&self) -> Vec<(String, Tensor)>;
     fn load_state(&mut self, saved: &HashMap<String, Tensor>) -> Result<(), StateError>;
     fn policy_state(&self) -> Vec<(String, Tensor)>;
+    /// The critic updates made by the run's first finished lap, where the targets' anneal
+    /// counts from (`[learner] tau_anneal_from = "first-lap"`).
+    fn set_first_lap(&mut self, updates: Option<u64>);
 }
 
 /// The entropy coefficient α = exp(log α), fixed or tuned (SAC, eq. 18).
@@ -172,6 +175,8 @@ pub struct Networks<C> {
     /// M: how many target critics each target takes its minimum over.
     target_critics: usize,
     pub entropy: Entropy,
+    /// The critic updates made by the run's first finished lap (none yet: `None`).
+    first_lap: Option<u64>,
 }
 
 impl<C> Networks<C> {
@@ -228,6 +233,7 @@ impl<C> Networks<C> {
             target_store,
             targets,
             target_critics: config.target_critics,
+            first_lap: None,
         })
     }
 
@@ -271,10 +277,10 @@ impl<C> Networks<C> {
         self.target_critics == self.critics.len()
     }
 
-    /// θ̄ ← τθ + (1 − τ)θ̄, with τ after the critic updates made so far
-    /// ([`LearnerConfig::target_rate`]).
+    /// θ̄ ← τθ + (1 − τ)θ̄, with τ after the critic updates made so far and by the first
+    /// lap ([`LearnerConfig::target_rate`]).
     pub fn polyak(&mut self, config: &LearnerConfig) {
-        let tau = config.target_rate(self.critic_optimizer.steps());
+        let tau = config.target_rate(self.critic_optimizer.steps(), self.first_lap);
         tch::no_grad(|| {
             let _ = self
                 .target_parameters
@@ -301,6 +307,10 @@ impl<C> Networks<C> {
 }
 
 impl<C> NetworkState for Networks<C> {
+    fn set_first_lap(&mut self, updates: Option<u64>) {
+        self.first_lap = updates;
+    }
+
     fn act(&self, observation: &Observation, deterministic: bool) -> Vec<f32> {
         self.actor.act(observation, deterministic, self.device)
     }
@@ -366,6 +376,7 @@ pub fn load_store(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::AnnealOrigin;
     use policy::InputShape;
     use rand::SeedableRng;
     use std::cell::Cell;
@@ -465,6 +476,7 @@ mod tests {
             tau: 0.0,
             tau_final: Some(0.5),
             tau_anneal_updates: [1, 1],
+            tau_anneal_from: AnnealOrigin::Start,
             ..LearnerConfig::default()
         };
         let architecture = config.architecture(InputShape::floats(3));
@@ -484,6 +496,46 @@ mod tests {
         assert!(
             (target - 0.95).abs() < 1e-6,
             "τ = 0.5 after one update: θ̄ = {target}"
+        );
+    }
+
+    #[test]
+    fn counted_from_the_first_lap_the_targets_hold_until_it_and_then_follow() {
+        // τ = 0 until one update after the first lap, 0.5 from then on.
+        let config = LearnerConfig {
+            hidden: vec![8],
+            tau: 0.0,
+            tau_final: Some(0.5),
+            tau_anneal_updates: [1, 1],
+            tau_anneal_from: AnnealOrigin::FirstLap,
+            ..LearnerConfig::default()
+        };
+        let architecture = config.architecture(InputShape::floats(3));
+        let mut networks = Networks::new(&architecture, 1, &config, Device::Cpu, |path| {
+            path.var("weight", &[4], nn::Init::Const(1.0))
+        })
+        .unwrap();
+        let mean = |t: &Tensor| t.mean(None).double_value(&[]);
+        let critic_step_and_polyak = |networks: &mut Networks<Tensor>| {
+            let gradient = networks.critic_optimizer.parameters().ones_like();
+            networks.critic_optimizer.step(gradient);
+            networks.polyak(&config);
+            mean(networks.target_parameters())
+        };
+        for _ in 0..3 {
+            assert_eq!(critic_step_and_polyak(&mut networks), 1.0, "no lap: τ = 0");
+        }
+        networks.set_first_lap(Some(3));
+        let critic = mean(networks.critic_optimizer.parameters());
+        let target = critic_step_and_polyak(&mut networks);
+        assert!(
+            target < 1.0,
+            "an update after the lap: τ = 0.5, θ̄ = {target}"
+        );
+        let followed = mean(networks.critic_optimizer.parameters());
+        assert!(
+            (target - (1.0 + followed) / 2.0).abs() < 1e-6,
+            "{critic} {target}"
         );
     }
 

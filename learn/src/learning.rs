@@ -39,6 +39,10 @@ pub struct Counters {
     /// sample batch in the memory (0: none). A resumed trainer reads on from the next one.
     #[serde(default)]
     pub feed_position: u64,
+    /// The updates made by the run's first finished lap, in training or in an evaluation
+    /// (none yet: `None`): where `[learner] tau_anneal_from = "first-lap"` counts from.
+    #[serde(default)]
+    pub first_lap: Option<u64>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -153,6 +157,8 @@ impl Learning {
         self.learner
             .load_state(&file.tensors)
             .map_err(|reason| file.mismatch(reason.0))?;
+        let first_lap = self.counters.first_lap;
+        self.learner.networks_mut().set_first_lap(first_lap);
         let memory = TensorFile::read(&set_file(set, MEMORY_FILE))?;
         self.memory
             .load_state(&memory.tensors)
@@ -229,6 +235,17 @@ impl Learning {
                 "{} needs each step's delays, and this world does not report them",
                 algorithm.name()
             ))),
+        }
+    }
+
+    /// Notes that an episode (training or evaluation) finished its lap: the first such lap
+    /// fixes where the targets' anneal counts from.
+    pub fn lap_finished(&mut self) {
+        if self.counters.first_lap.is_none() {
+            let updates = self.counters.updates;
+            self.counters.first_lap = Some(updates);
+            self.learner.networks_mut().set_first_lap(Some(updates));
+            tracing::info!("first finished lap after {updates} updates");
         }
     }
 
@@ -385,5 +402,96 @@ impl UpdateReports {
         };
         self.since = (Instant::now(), counters.updates, counters.env_steps);
         Some(stats)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::AnnealOrigin;
+    use crate::sac::Sac;
+    use env::Observation;
+    use rand::SeedableRng;
+    use tch::Device;
+
+    /// A SAC learning on 3 floats whose targets stand still (τ = 0) until the first lap and
+    /// copy the critics (τ = 1) from the first update after it.
+    fn learning(dir: &Path) -> Learning {
+        let space = ObservationSpace::floats(&[("x", 3)]);
+        let config = LearnerConfig {
+            hidden: vec![8],
+            batch_size: 4,
+            tau: 0.0,
+            tau_final: Some(1.0),
+            tau_anneal_updates: [1, 1],
+            tau_anneal_from: AnnealOrigin::FirstLap,
+            ..LearnerConfig::default()
+        };
+        let sac = Sac::new(InputShape::from(&space), 1, config, Device::Cpu).unwrap();
+        let train = TrainConfig {
+            start_steps: 0,
+            ..TrainConfig::default()
+        };
+        Learning::new(Box::new(sac), &space, 1, train, dir, BTreeMap::new())
+    }
+
+    /// Pushes `steps` transitions and makes their updates.
+    fn learn(learning: &mut Learning, steps: usize, rng: &mut ChaCha8Rng) {
+        let observation = Observation {
+            floats: vec![0.1, 0.2, 0.3],
+            images: None,
+        };
+        for _ in 0..steps {
+            learning
+                .remember(&Transition {
+                    observation: &observation,
+                    action: &[0.5],
+                    reward: 1.0,
+                    next_observation: &observation,
+                    terminal: false,
+                    end: false,
+                    delays: None,
+                })
+                .unwrap();
+            learning.learn_from(1, rng, |_, _| {});
+        }
+    }
+
+    /// Whether the targets equal the critics, variable for variable.
+    fn targets_are_the_critics(learning: &Learning) -> bool {
+        let state: BTreeMap<String, tch::Tensor> = learning.learner.state().into_iter().collect();
+        let critics: Vec<_> = state.keys().filter(|k| k.starts_with("critic.")).collect();
+        assert!(!critics.is_empty(), "{:?}", state.keys());
+        critics.into_iter().all(|name| {
+            let target = name.replacen("critic.", "target.", 1);
+            state[name].equal(&state[&target])
+        })
+    }
+
+    #[test]
+    fn the_first_lap_is_kept_once_and_a_resumed_run_anneals_from_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut run = learning(dir.path());
+        learn(&mut run, 5, &mut rng);
+        assert!(!targets_are_the_critics(&run), "τ = 0 before any lap");
+        run.lap_finished();
+        learn(&mut run, 1, &mut rng);
+        run.lap_finished();
+        assert_eq!(
+            run.counters.first_lap,
+            Some(5),
+            "the first lap counts, not the next"
+        );
+        run.save().unwrap();
+
+        let mut resumed = learning(dir.path());
+        resumed.resume().unwrap();
+        assert_eq!(resumed.counters.first_lap, Some(5));
+        learn(&mut resumed, 1, &mut rng);
+        assert!(
+            targets_are_the_critics(&resumed),
+            "two updates after the lap, resumed: τ = 1"
+        );
     }
 }

@@ -114,11 +114,17 @@ impl<E: Env> Trainer<E> {
                 wall_before,
             )?;
             on_event(TrainEvent::Episode(&report));
+            if report.finished {
+                self.learning.lap_finished();
+            }
             let (counters, config) = (&mut self.learning.counters, &self.learning.config);
             if counters.env_steps >= counters.next_eval {
                 counters.next_eval += config.eval_every as u64;
                 let evaluations = self.evaluate(self.config().eval_episodes)?;
                 on_event(TrainEvent::Evaluation(&evaluations));
+                if evaluations.iter().any(|e| e.report.finished) {
+                    self.learning.lap_finished();
+                }
                 let score = Score::of(&evaluations, self.counters().env_steps);
                 if self.counters().best.is_none_or(|best| score.beats(&best)) {
                     self.learning.counters.best = Some(score);

@@ -255,6 +255,9 @@ impl RemoteTrainer {
                 }
             });
         for episode in &batch.episodes {
+            if episode.finished {
+                self.learning.lap_finished();
+            }
             let counters = self.learning.counters();
             let report = EpisodeReport {
                 episode: episode.episode,
@@ -568,15 +571,15 @@ mod tests {
     use learn::{LearnerConfig, TrainConfig, build_learner};
 
     use super::*;
+    use crate::samples::{OwnedStep, SampleEncoder};
 
     fn space() -> (ObservationSpace, usize) {
         let env = SimEnv::new(&SimConfig::default(), &RacingSettings::default(), 0).unwrap();
         (env.observation_space(), env.action_space().dim)
     }
 
-    #[test]
-    fn only_an_actor_the_trainer_published_can_become_the_runs_policy() {
-        let dir = tempfile::tempdir().unwrap();
+    /// A trainer of small sim networks writing into `dir`.
+    fn trainer(dir: &std::path::Path) -> RemoteTrainer {
         let (space, action_dim) = space();
         let config = LearnerConfig {
             hidden: vec![8],
@@ -588,7 +591,7 @@ mod tests {
             &space,
             action_dim,
             TrainConfig::default(),
-            dir.path(),
+            dir,
             BTreeMap::new(),
         );
         let settings = TrainerSettings {
@@ -596,7 +599,58 @@ mod tests {
             config: RemoteConfig::default(),
             seed: 0,
         };
-        let mut trainer = RemoteTrainer::new(learning, settings);
+        RemoteTrainer::new(learning, settings)
+    }
+
+    #[test]
+    fn a_workers_first_finished_lap_is_where_the_targets_anneal_counts_from() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut trainer = trainer(dir.path());
+        let (space, action_dim) = space();
+        let mut reports = UpdateReports::new(trainer.learning.counters(), 1000);
+        let mut encoder = SampleEncoder::new("w", None, false);
+        let observation = env::Observation {
+            floats: vec![0.0; space.float_len()],
+            images: None,
+        };
+        // One-step episodes, each reported with its summary.
+        let mut arrive = |trainer: &mut RemoteTrainer, sequence, finished| {
+            encoder.start(&observation).unwrap();
+            let step = OwnedStep {
+                action: vec![0.0; action_dim],
+                reward: 1.0,
+                terminal: true,
+                end: true,
+                delays: None,
+                next: observation.clone(),
+            };
+            encoder.push(&step).unwrap();
+            encoder.episode(EpisodeSummary {
+                finished,
+                ..EpisodeSummary::default()
+            });
+            let arrival = Arrival {
+                sequence,
+                batch: Ok(encoder.take_batch(0, None).unwrap().unwrap()),
+            };
+            let mut refused = |event: TrainerEvent<'_>| {
+                if let TrainerEvent::Rejected { reason, .. } = event {
+                    panic!("{reason}");
+                }
+            };
+            trainer.learn(arrival, &mut reports, &mut refused).unwrap();
+        };
+        arrive(&mut trainer, 1, false);
+        assert_eq!(trainer.learning.counters().first_lap, None);
+        arrive(&mut trainer, 2, true);
+        arrive(&mut trainer, 3, true);
+        assert_eq!(trainer.learning.counters().first_lap, Some(0));
+    }
+
+    #[test]
+    fn only_an_actor_the_trainer_published_can_become_the_runs_policy() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut trainer = trainer(dir.path());
         let (newest, _workers) = watch::channel(None);
         trainer.publish(&newest, &mut |_| {}).unwrap();
         let published = Weights::clone(newest.borrow().as_ref().unwrap());
