@@ -467,32 +467,45 @@ mod tests {
         assert!(close(first_step(&mut two_rates, false), 1e-3));
     }
 
-    #[test]
-    fn the_targets_follow_at_the_rate_the_critic_updates_so_far_give() {
-        // τ = 0 before the first critic update, 0.5 from it on.
+    /// Networks whose critics are one 4-weight variable of ones, with τ = 0 until one
+    /// critic update past `origin`'s start, 0.5 from then on.
+    fn one_variable_networks(origin: AnnealOrigin) -> (LearnerConfig, Networks<Tensor>) {
         let config = LearnerConfig {
             hidden: vec![8],
             learning_rate: 0.1,
             tau: 0.0,
             tau_final: Some(0.5),
             tau_anneal_updates: [1, 1],
-            tau_anneal_from: AnnealOrigin::Start,
+            tau_anneal_from: origin,
             ..LearnerConfig::default()
         };
         let architecture = config.architecture(InputShape::floats(3));
-        let mut networks = Networks::new(&architecture, 1, &config, Device::Cpu, |path| {
+        let networks = Networks::new(&architecture, 1, &config, Device::Cpu, |path| {
             path.var("weight", &[4], nn::Init::Const(1.0))
         })
         .unwrap();
-        let mean = |t: &Tensor| t.mean(None).double_value(&[]);
-        networks
-            .critic_optimizer
-            .step(networks.critic_optimizer.parameters().ones_like());
-        // Adam's first step: θ = 1 − 0.1 (m̂/√v̂ = 1); the target still at 1.
+        (config, networks)
+    }
+
+    fn mean(t: &Tensor) -> f64 {
+        t.mean(None).double_value(&[])
+    }
+
+    /// A critic step of gradient 1, then the targets' Polyak step; the targets' mean after.
+    fn critic_step_and_polyak(networks: &mut Networks<Tensor>, config: &LearnerConfig) -> f64 {
+        let gradient = networks.critic_optimizer.parameters().ones_like();
+        networks.critic_optimizer.step(gradient);
+        networks.polyak(config);
+        mean(networks.target_parameters())
+    }
+
+    #[test]
+    fn the_targets_follow_at_the_rate_the_critic_updates_so_far_give() {
+        let (config, mut networks) = one_variable_networks(AnnealOrigin::Start);
+        let target = critic_step_and_polyak(&mut networks, &config);
+        // Adam's first step: θ = 1 − 0.1 (m̂/√v̂ = 1); τ = 0.5 after it: θ̄ = (1 + 0.9)/2.
         let critic = mean(networks.critic_optimizer.parameters());
         assert!((critic - 0.9).abs() < 1e-6, "{critic}");
-        networks.polyak(&config);
-        let target = mean(networks.target_parameters());
         assert!(
             (target - 0.95).abs() < 1e-6,
             "τ = 0.5 after one update: θ̄ = {target}"
@@ -501,41 +514,17 @@ mod tests {
 
     #[test]
     fn counted_from_the_first_lap_the_targets_hold_until_it_and_then_follow() {
-        // τ = 0 until one update after the first lap, 0.5 from then on.
-        let config = LearnerConfig {
-            hidden: vec![8],
-            tau: 0.0,
-            tau_final: Some(0.5),
-            tau_anneal_updates: [1, 1],
-            tau_anneal_from: AnnealOrigin::FirstLap,
-            ..LearnerConfig::default()
-        };
-        let architecture = config.architecture(InputShape::floats(3));
-        let mut networks = Networks::new(&architecture, 1, &config, Device::Cpu, |path| {
-            path.var("weight", &[4], nn::Init::Const(1.0))
-        })
-        .unwrap();
-        let mean = |t: &Tensor| t.mean(None).double_value(&[]);
-        let critic_step_and_polyak = |networks: &mut Networks<Tensor>| {
-            let gradient = networks.critic_optimizer.parameters().ones_like();
-            networks.critic_optimizer.step(gradient);
-            networks.polyak(&config);
-            mean(networks.target_parameters())
-        };
+        let (config, mut networks) = one_variable_networks(AnnealOrigin::FirstLap);
         for _ in 0..3 {
-            assert_eq!(critic_step_and_polyak(&mut networks), 1.0, "no lap: τ = 0");
+            let target = critic_step_and_polyak(&mut networks, &config);
+            assert_eq!(target, 1.0, "no lap: τ = 0");
         }
         networks.set_first_lap(Some(3));
+        let target = critic_step_and_polyak(&mut networks, &config);
         let critic = mean(networks.critic_optimizer.parameters());
-        let target = critic_step_and_polyak(&mut networks);
         assert!(
-            target < 1.0,
-            "an update after the lap: τ = 0.5, θ̄ = {target}"
-        );
-        let followed = mean(networks.critic_optimizer.parameters());
-        assert!(
-            (target - (1.0 + followed) / 2.0).abs() < 1e-6,
-            "{critic} {target}"
+            critic < 1.0 && (target - (1.0 + critic) / 2.0).abs() < 1e-6,
+            "an update after the lap: τ = 0.5, θ = {critic}, θ̄ = {target}"
         );
     }
 
