@@ -366,7 +366,17 @@ fn compare(runs: &[PathBuf], out: &Path, by_folder: bool) -> anyhow::Result<()> 
             each.join(", ")
         );
     }
-    let palette = [BLUE, RED, RGBColor(30, 150, 60), MAGENTA];
+    // Eight colours apart, so an ablation of up to eight variants repeats none.
+    let palette = [
+        BLUE,
+        RED,
+        RGBColor(30, 150, 60),
+        MAGENTA,
+        RGBColor(230, 140, 0),
+        RGBColor(0, 150, 170),
+        RGBColor(140, 80, 30),
+        BLACK,
+    ];
     let light = |c: RGBColor| {
         RGBColor(
             ((u16::from(c.0) + 2 * 255) / 3) as u8,
