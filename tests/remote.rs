@@ -43,7 +43,13 @@ fn setup_with_sim(dir: &Path, train: &str, sim: &str) -> String {
             .lines()
             .any(|own| own.split('=').next().unwrap().trim() == key)
     };
-    let defaults = ["steps = 8000", "checkpoint_every = 2000"];
+    // One update a step and τ 0.002 → 0.001 over updates 5,000–15,000: the defaults before
+    // 24 December 2026, which these runs' budgets were measured with.
+    let defaults = [
+        "steps = 8000",
+        "checkpoint_every = 2000",
+        "updates_per_step = 1.0",
+    ];
     let train_lines: Vec<&str> = defaults
         .into_iter()
         .filter(|line| !replaced(line))
@@ -64,6 +70,8 @@ track = \"oval\"
 [learner]
 hidden = [64, 64]
 batch_size = 64
+tau_final = 0.001
+tau_anneal_updates = [5000, 15000]
 [train]
 start_steps = 600
 report_every = 100

@@ -74,7 +74,10 @@ impl std::str::FromStr for Algorithm {
 /// overestimation through bootstrapping, which made a lapping car stop: with the paper's
 /// 0.99 and 0.005 one seed in three stopped; with these, four seeds of five kept every later
 /// evaluation lap over 60,000 steps, and with τ moving on to 0.001 between critic updates
-/// 5,000 and 15,000 (once the first laps are learnt) seven of seven.
+/// 5,000 and 15,000 (once the first laps are learnt) seven of seven. With two updates a step
+/// (`[train] updates_per_step`, which the oval's slowest runs need) τ moves from 0.002 to
+/// 0.0005 between updates 10,000 and 30,000 (env steps 10,000–20,000): fast targets while
+/// the first laps are learnt, and per env step the slow target of one update a step after.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
@@ -247,8 +250,8 @@ impl Default for LearnerConfig {
             actor_learning_rate: None,
             gamma: 0.98,
             tau: 0.002,
-            tau_final: Some(0.001),
-            tau_anneal_updates: [5_000, 15_000],
+            tau_final: Some(0.0005),
+            tau_anneal_updates: [10_000, 30_000],
             tau_anneal_from: AnnealOrigin::Start,
             reward_scale: 5.0,
             alpha: 0.01,
@@ -279,7 +282,8 @@ pub struct TrainConfig {
     /// Steps of uniformly random actions before the first update (the paper's 10,000 is
     /// twice what the synthetic track needs).
     pub start_steps: usize,
-    /// Gradient updates per environment step once training has started.
+    /// Gradient updates per environment step once training has started. Two by default: the
+    /// oval's slowest runs lap within 15,000 steps only with them (docs/experiments/oval.md).
     pub updates_per_step: f64,
     /// Correlation ρ from one step to the next of the exploring policy's noise ε in
     /// a = tanh(μ + σε), in [0, 1): ε_t = ρ ε_{t−1} + √(1 − ρ²) z_t (each ε_t still standard
@@ -349,7 +353,7 @@ impl Default for TrainConfig {
             delayed: false,
             steps: 60_000,
             start_steps: 5_000,
-            updates_per_step: 1.0,
+            updates_per_step: 2.0,
             exploration_correlation: 0.97,
             memory_size: 1_000_000,
             eval_every: 5_000,
@@ -403,8 +407,8 @@ mod tests {
     #[test]
     fn tau_moves_from_tau_to_tau_final_over_the_anneal_window_and_stays() {
         let by_default = LearnerConfig::default();
-        assert_eq!(by_default.target_rate(5_000, None), 0.002);
-        assert_eq!(by_default.target_rate(15_000, None), 0.001);
+        assert_eq!(by_default.target_rate(10_000, None), 0.002);
+        assert_eq!(by_default.target_rate(30_000, None), 0.0005);
         let constant = LearnerConfig {
             tau_final: None,
             ..LearnerConfig::default()

@@ -60,6 +60,8 @@ fn dcac_swings_the_delayed_pendulum_up_within_10000_steps() {
         steps: 10_000,
         start_steps: 1_000,
         eval_every: 1_000_000,
+        // One update a step, as the pendulum was tuned.
+        updates_per_step: 1.0,
         ..TrainConfig::default()
     };
     let mut trainer = trainer(env, delayed(2), config, training, dir.path());

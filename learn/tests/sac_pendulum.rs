@@ -68,6 +68,8 @@ fn swings_up(learner: LearnerConfig, steps: usize) {
         steps,
         start_steps: 1_000,
         eval_every: 1_000_000,
+        // One update a step, as the pendulum was tuned.
+        updates_per_step: 1.0,
         ..TrainConfig::default()
     };
     let mut trainer = trainer(dir.path(), learner, &config);

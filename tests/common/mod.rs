@@ -43,6 +43,7 @@ tau = 0.005
 tau_final = 0.005
 [train]
 exploration_correlation = 0.0
+updates_per_step = 1.0
 steps = 8000
 start_steps = 1000
 eval_every = 1000
