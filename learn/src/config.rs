@@ -454,6 +454,7 @@ mod tests {
     #[test]
     fn counted_from_the_first_lap_tau_waits_for_it_then_moves() {
         let from_the_lap = LearnerConfig {
+            tau_final: Some(0.001),
             tau_anneal_updates: [0, 10_000],
             tau_anneal_from: AnnealOrigin::FirstLap,
             ..LearnerConfig::default()

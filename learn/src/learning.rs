@@ -428,8 +428,10 @@ mod tests {
             ..LearnerConfig::default()
         };
         let sac = Sac::new(InputShape::from(&space), 1, config, Device::Cpu).unwrap();
+        // One update a step, so that steps and updates count alike.
         let train = TrainConfig {
             start_steps: 0,
+            updates_per_step: 1.0,
             ..TrainConfig::default()
         };
         Learning::new(Box::new(sac), &space, 1, train, dir, BTreeMap::new())

@@ -155,7 +155,8 @@ fn a_resumed_run_makes_exactly_the_updates_of_the_uninterrupted_one() {
     )
     .resume()
     .unwrap();
-    assert_eq!(resumed.counters().updates, 300);
+    let per_step = TrainConfig::default().updates_per_step;
+    assert_eq!(resumed.counters().updates, (300.0 * per_step) as u64);
     resumed.run(&AtomicBool::new(false), |_| {}).unwrap();
 
     let (a, b) = (state(&whole), state(&resumed));
