@@ -1,6 +1,7 @@
 //! `[learner]` and `[train]` of the config: which algorithm learns with which networks, and
 //! the schedule of a run. Plain data, read without libtorch (a policy file stores them).
 
+use std::ops::RangeInclusive;
 use std::path::PathBuf;
 
 use env::EnvKind;
@@ -61,6 +62,19 @@ impl std::str::FromStr for Algorithm {
             _ => Err(format!("unknown algorithm `{name}`: use sac, rtac or dcac")),
         }
     }
+}
+
+/// `start` until the count `at` reaches `first`, then moving linearly to `end` by `last`, and
+/// `end` from there on (`first = last`: a switch at `last`).
+fn linear_schedule(start: f64, end: f64, [first, last]: [u64; 2], at: u64) -> f64 {
+    let progress = if at >= last {
+        1.0
+    } else if at <= first {
+        0.0
+    } else {
+        (at - first) as f64 / (last - first) as f64
+    };
+    start + (end - start) * progress
 }
 
 /// `[learner]` in the config; defaults are the DCAC paper's except these, each measured on
@@ -160,15 +174,7 @@ impl LearnerConfig {
             (AnnealOrigin::FirstLap, Some(first_lap)) => updates.saturating_sub(first_lap),
             (AnnealOrigin::FirstLap, None) => return self.tau,
         };
-        let [first, last] = self.tau_anneal_updates;
-        let progress = if updates >= last {
-            1.0
-        } else if updates <= first {
-            0.0
-        } else {
-            (updates - first) as f64 / (last - first) as f64
-        };
-        self.tau + (tau_final - self.tau) * progress
+        linear_schedule(self.tau, tau_final, self.tau_anneal_updates, updates)
     }
 
     /// The algorithm, and the critics where they are not its twins: "SAC", "SAC with 10
@@ -285,6 +291,12 @@ pub struct TrainConfig {
     /// Gradient updates per environment step once training has started. Two by default: the
     /// oval's slowest runs lap within 15,000 steps only with them (docs/experiments/oval.md).
     pub updates_per_step: f64,
+    /// Where set, the updates per step move linearly from `updates_per_step` to this over the
+    /// env steps `updates_anneal_steps`, and stay there: many updates while the first laps are
+    /// learnt, fewer once the run keeps them.
+    pub updates_per_step_final: Option<f64>,
+    /// The first and last env step of `updates_per_step_final`'s move (equal: a switch).
+    pub updates_anneal_steps: [u64; 2],
     /// Correlation ρ from one step to the next of the exploring policy's noise ε in
     /// a = tanh(μ + σε), in [0, 1): ε_t = ρ ε_{t−1} + √(1 − ρ²) z_t (each ε_t still standard
     /// normal). 0 draws ε anew every step, as SAC does; 0.97 (a time constant of about 33
@@ -312,6 +324,24 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
+    /// The updates owed by the env steps `steps` (numbered from 1): `updates_per_step` each,
+    /// moving to `updates_per_step_final` (where set) over `updates_anneal_steps`.
+    pub fn updates_owed(&self, steps: RangeInclusive<u64>) -> f64 {
+        match self.updates_per_step_final {
+            None => self.updates_per_step * steps.count() as f64,
+            Some(rate_final) => steps
+                .map(|step| {
+                    linear_schedule(
+                        self.updates_per_step,
+                        rate_final,
+                        self.updates_anneal_steps,
+                        step,
+                    )
+                })
+                .sum(),
+        }
+    }
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         if self.memory_size == 0 || self.report_every == 0 {
             return Err(ConfigError(
@@ -322,6 +352,17 @@ impl TrainConfig {
             return Err(ConfigError(format!(
                 "[train] updates_per_step = {} must be a number ≥ 0",
                 self.updates_per_step
+            )));
+        }
+        let [first, last] = self.updates_anneal_steps;
+        if self
+            .updates_per_step_final
+            .is_some_and(|rate| !(rate >= 0.0 && rate.is_finite()))
+            || first > last
+        {
+            return Err(ConfigError(format!(
+                "[train] updates_per_step_final must be a number ≥ 0 and updates_anneal_steps = \
+                 [{first}, {last}] must not end before it starts"
             )));
         }
         if !(0.0..1.0).contains(&self.exploration_correlation) {
@@ -354,6 +395,8 @@ impl Default for TrainConfig {
             steps: 60_000,
             start_steps: 5_000,
             updates_per_step: 2.0,
+            updates_per_step_final: None,
+            updates_anneal_steps: [20_000, 20_000],
             exploration_correlation: 0.97,
             memory_size: 1_000_000,
             eval_every: 5_000,
@@ -402,6 +445,47 @@ mod tests {
             ..twins
         };
         assert_eq!(ensemble.describe(), "DCAC with 4 critics");
+    }
+
+    #[test]
+    fn updates_per_step_move_to_their_final_rate_over_the_anneal_steps_and_stay() {
+        let constant = TrainConfig {
+            updates_per_step: 0.5,
+            ..TrainConfig::default()
+        };
+        assert_eq!(constant.updates_owed(1..=7), 3.5);
+        let annealed = TrainConfig {
+            updates_per_step: 2.0,
+            updates_per_step_final: Some(1.0),
+            updates_anneal_steps: [100, 200],
+            ..TrainConfig::default()
+        };
+        assert_eq!(annealed.updates_owed(1..=100), 200.0);
+        assert_eq!(annealed.updates_owed(150..=150), 1.5);
+        assert_eq!(annealed.updates_owed(200..=209), 10.0);
+        // Over the window the rate falls by 0.01 a step: 2 − 0.01·(t − 100) summed.
+        let window: f64 = (101..=200).map(|t| 2.0 - 0.01 * (t - 100) as f64).sum();
+        assert!((annealed.updates_owed(101..=200) - window).abs() < 1e-9);
+        let switch = TrainConfig {
+            updates_anneal_steps: [20_000, 20_000],
+            ..annealed.clone()
+        };
+        assert_eq!(switch.updates_owed(19_999..=19_999), 2.0);
+        assert_eq!(switch.updates_owed(20_000..=20_000), 1.0);
+        for bad in [
+            TrainConfig {
+                updates_per_step_final: Some(-1.0),
+                ..annealed.clone()
+            },
+            TrainConfig {
+                updates_anneal_steps: [200, 100],
+                ..annealed.clone()
+            },
+        ] {
+            let error = bad.validate().unwrap_err().0;
+            assert!(error.contains("updates_per_step_final"), "{error}");
+        }
+        annealed.validate().unwrap();
     }
 
     #[test]

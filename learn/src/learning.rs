@@ -250,20 +250,23 @@ impl Learning {
     }
 
     /// Counts `steps` new env steps; once past `start_steps` with enough in memory, they owe
-    /// `updates_per_step` updates each, which are made, each reported to `on_update`.
+    /// their updates ([`TrainConfig::updates_owed`]), which are made, each reported to `on_update`.
     pub fn learn_from(
         &mut self,
         steps: u64,
         rng: &mut ChaCha8Rng,
         mut on_update: impl FnMut(UpdateReport, &Counters),
     ) {
+        let first_new_step = self.counters.env_steps + 1;
         self.counters.env_steps += steps;
         if self.counters.env_steps <= self.config.start_steps as u64
             || self.memory.len() < self.learner.min_memory()
         {
             return;
         }
-        self.counters.owed_updates += self.config.updates_per_step * steps as f64;
+        self.counters.owed_updates += self
+            .config
+            .updates_owed(first_new_step..=self.counters.env_steps);
         while self.counters.owed_updates >= 1.0 {
             let update = self.learner.update(&self.memory, rng);
             self.counters.updates += 1;
