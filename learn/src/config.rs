@@ -88,10 +88,9 @@ fn linear_schedule(start: f64, end: f64, [first, last]: [u64; 2], at: u64) -> f6
 /// overestimation through bootstrapping, which made a lapping car stop: with the paper's
 /// 0.99 and 0.005 one seed in three stopped; with these, four seeds of five kept every later
 /// evaluation lap over 60,000 steps, and with τ moving on to 0.001 between critic updates
-/// 5,000 and 15,000 (once the first laps are learnt) seven of seven. With two updates a step
-/// (`[train] updates_per_step`, which the oval's slowest runs need) τ moves from 0.002 to
-/// 0.0005 between updates 10,000 and 30,000 (env steps 10,000–20,000): fast targets while
-/// the first laps are learnt, and per env step the slow target of one update a step after.
+/// 5,000 and 15,000 (once the first laps are learnt) seven of seven. Two updates a step
+/// (`[train] updates_per_step`), which the oval's slowest run needs, lost a classic seed late
+/// in the run under each of the four target schedules measured with them.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
@@ -256,8 +255,8 @@ impl Default for LearnerConfig {
             actor_learning_rate: None,
             gamma: 0.98,
             tau: 0.002,
-            tau_final: Some(0.0005),
-            tau_anneal_updates: [10_000, 30_000],
+            tau_final: Some(0.001),
+            tau_anneal_updates: [5_000, 15_000],
             tau_anneal_from: AnnealOrigin::Start,
             reward_scale: 5.0,
             alpha: 0.01,
@@ -288,8 +287,7 @@ pub struct TrainConfig {
     /// Steps of uniformly random actions before the first update (the paper's 10,000 is
     /// twice what the synthetic track needs).
     pub start_steps: usize,
-    /// Gradient updates per environment step once training has started. Two by default: the
-    /// oval's slowest runs lap within 15,000 steps only with them (docs/experiments/oval.md).
+    /// Gradient updates per environment step once training has started.
     pub updates_per_step: f64,
     /// Where set, the updates per step move linearly from `updates_per_step` to this over the
     /// env steps `updates_anneal_steps`, and stay there: many updates while the first laps are
@@ -394,7 +392,7 @@ impl Default for TrainConfig {
             delayed: false,
             steps: 60_000,
             start_steps: 5_000,
-            updates_per_step: 2.0,
+            updates_per_step: 1.0,
             updates_per_step_final: None,
             updates_anneal_steps: [20_000, 20_000],
             exploration_correlation: 0.97,
@@ -491,8 +489,8 @@ mod tests {
     #[test]
     fn tau_moves_from_tau_to_tau_final_over_the_anneal_window_and_stays() {
         let by_default = LearnerConfig::default();
-        assert_eq!(by_default.target_rate(10_000, None), 0.002);
-        assert_eq!(by_default.target_rate(30_000, None), 0.0005);
+        assert_eq!(by_default.target_rate(5_000, None), 0.002);
+        assert_eq!(by_default.target_rate(15_000, None), 0.001);
         let constant = LearnerConfig {
             tau_final: None,
             ..LearnerConfig::default()
