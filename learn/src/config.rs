@@ -88,9 +88,12 @@ fn linear_schedule(start: f64, end: f64, [first, last]: [u64; 2], at: u64) -> f6
 /// overestimation through bootstrapping, which made a lapping car stop: with the paper's
 /// 0.99 and 0.005 one seed in three stopped; with these, four seeds of five kept every later
 /// evaluation lap over 60,000 steps, and with τ moving on to 0.001 between critic updates
-/// 5,000 and 15,000 (once the first laps are learnt) seven of seven. Two updates a step
-/// (`[train] updates_per_step`), which the oval's slowest run needs, lost a classic seed late
-/// in the run under each of the four target schedules measured with them.
+/// 5,000 and 15,000 (once the first laps are learnt) seven of seven. The oval's slowest run
+/// needs more updates in its first 15,000 steps: two a step until then (`[train]
+/// updates_per_step`, `updates_per_step_final`), so τ leaves 0.002 at update 10,000 and
+/// reaches 0.001 at update 23,333 (env step 18,333); after that, one update a step at
+/// τ = 0.001 as before. Two updates a step throughout lost a classic seed late in its run
+/// under each of the four target schedules measured with them.
 #[derive(Clone, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
@@ -256,7 +259,7 @@ impl Default for LearnerConfig {
             gamma: 0.98,
             tau: 0.002,
             tau_final: Some(0.001),
-            tau_anneal_updates: [5_000, 15_000],
+            tau_anneal_updates: [10_000, 23_333],
             tau_anneal_from: AnnealOrigin::Start,
             reward_scale: 5.0,
             alpha: 0.01,
@@ -287,7 +290,10 @@ pub struct TrainConfig {
     /// Steps of uniformly random actions before the first update (the paper's 10,000 is
     /// twice what the synthetic track needs).
     pub start_steps: usize,
-    /// Gradient updates per environment step once training has started.
+    /// Gradient updates per environment step once training has started. Two by default until
+    /// env step 15,000 (`updates_anneal_steps`), then one (`updates_per_step_final`): the oval's
+    /// slowest runs lap within 15,000 steps only with two, and two throughout lost a classic
+    /// seed late in its run (docs/experiments/stability.md).
     pub updates_per_step: f64,
     /// Where set, the updates per step move linearly from `updates_per_step` to this over the
     /// env steps `updates_anneal_steps`, and stay there: many updates while the first laps are
@@ -392,9 +398,9 @@ impl Default for TrainConfig {
             delayed: false,
             steps: 60_000,
             start_steps: 5_000,
-            updates_per_step: 1.0,
-            updates_per_step_final: None,
-            updates_anneal_steps: [20_000, 20_000],
+            updates_per_step: 2.0,
+            updates_per_step_final: Some(1.0),
+            updates_anneal_steps: [15_000, 15_000],
             exploration_correlation: 0.97,
             memory_size: 1_000_000,
             eval_every: 5_000,
@@ -489,8 +495,11 @@ mod tests {
     #[test]
     fn tau_moves_from_tau_to_tau_final_over_the_anneal_window_and_stays() {
         let by_default = LearnerConfig::default();
-        assert_eq!(by_default.target_rate(5_000, None), 0.002);
-        assert_eq!(by_default.target_rate(15_000, None), 0.001);
+        assert_eq!(by_default.target_rate(10_000, None), 0.002);
+        assert_eq!(by_default.target_rate(23_333, None), 0.001);
+        let by_default = TrainConfig::default();
+        assert_eq!(by_default.updates_owed(5_001..=14_999), 2.0 * 9_999.0);
+        assert_eq!(by_default.updates_owed(15_000..=60_000), 45_001.0);
         let constant = LearnerConfig {
             tau_final: None,
             ..LearnerConfig::default()
