@@ -451,6 +451,18 @@ mod tests {
         assert_eq!(ensemble.describe(), "DCAC with 4 critics");
     }
 
+    /// Each of `configs` fails `validate` with an error that names `key`.
+    fn assert_each_refused_naming<C>(
+        configs: &[C],
+        validate: fn(&C) -> Result<(), ConfigError>,
+        key: &str,
+    ) {
+        for config in configs {
+            let error = validate(config).unwrap_err().0;
+            assert!(error.contains(key), "{error}");
+        }
+    }
+
     #[test]
     fn updates_per_step_move_to_their_final_rate_over_the_anneal_steps_and_stay() {
         let constant = TrainConfig {
@@ -476,7 +488,7 @@ mod tests {
         };
         assert_eq!(switch.updates_owed(19_999..=19_999), 2.0);
         assert_eq!(switch.updates_owed(20_000..=20_000), 1.0);
-        for bad in [
+        let refused = [
             TrainConfig {
                 updates_per_step_final: Some(-1.0),
                 ..annealed.clone()
@@ -485,10 +497,8 @@ mod tests {
                 updates_anneal_steps: [200, 100],
                 ..annealed.clone()
             },
-        ] {
-            let error = bad.validate().unwrap_err().0;
-            assert!(error.contains("updates_per_step_final"), "{error}");
-        }
+        ];
+        assert_each_refused_naming(&refused, TrainConfig::validate, "updates_per_step_final");
         annealed.validate().unwrap();
     }
 
@@ -526,7 +536,7 @@ mod tests {
             (switch.target_rate(6, None), switch.target_rate(7, None)),
             (0.002, 0.001)
         );
-        for bad in [
+        let refused = [
             LearnerConfig {
                 tau_final: Some(1.5),
                 ..annealed.clone()
@@ -535,10 +545,8 @@ mod tests {
                 tau_anneal_updates: [20_000, 10_000],
                 ..annealed.clone()
             },
-        ] {
-            let error = bad.validate().unwrap_err().0;
-            assert!(error.contains("tau_final"), "{error}");
-        }
+        ];
+        assert_each_refused_naming(&refused, LearnerConfig::validate, "tau_final");
         annealed.validate().unwrap();
     }
 
