@@ -1,8 +1,9 @@
 //! `rtrl bench --remote`: remote training's transport on loopback, through a NATS server run
-//! by this binary's `rtrl serve` with TLS and a token per role as in production — samples per
-//! second from workers to the trainer (encoded on the worker, stored by the stream, consumed
-//! and decoded by the trainer) and the latency of a weight broadcast, for the lidar and the
-//! image pipeline.
+//! by this binary's `rtrl serve` with TLS, an account per worker and signed weights as in
+//! production — samples per second from workers to the trainer (encoded on the worker, stored
+//! by the stream through the worker's account, consumed, bounds-checked and decoded by the
+//! trainer) and the latency of a signed weight broadcast until every worker has verified it,
+//! for the lidar and the image pipeline.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -15,12 +16,14 @@ use learn::LearnerConfig;
 use learn::run_folder::write_private;
 use policy::{InputShape, PolicyShape};
 use prost::Message;
+use remote::credentials::{self, Key};
+use remote::nats::FeedPosition;
 use remote::nats::{self, Connection};
 use remote::proto::{SampleBatch, Weights};
 use remote::samples::OwnedStep;
 use remote::{
-    Credentials, RemoteConfig, Role, SampleDecoder, SampleEncoder, Transport, generate_credentials,
-    weights,
+    Credentials, RemoteConfig, Role, SampleDecoder, SampleEncoder, Transport, signing, weights,
+    wire,
 };
 use serde_json::json;
 use tokio_stream::StreamExt;
@@ -33,29 +36,45 @@ const WORKERS: usize = 2;
 /// Weight broadcasts timed.
 const BROADCASTS: usize = 20;
 
-/// `rtrl serve` of this binary on a free loopback port, with fresh credentials and store in a
-/// temporary folder; killed when dropped.
+/// `rtrl serve` of this binary on a free loopback port, with fresh credentials (the trainer
+/// and [`WORKERS`] workers) and store in a temporary folder; killed when dropped.
 struct Server {
     process: std::process::Child,
     address: String,
     certificate: std::path::PathBuf,
-    tokens: remote::nats::Tokens,
+    trainer: std::path::PathBuf,
+    workers: Vec<std::path::PathBuf>,
     _dir: tempfile::TempDir,
 }
 
 impl Server {
     fn start(remote: &RemoteConfig) -> anyhow::Result<Self> {
         let dir = tempfile::tempdir()?;
-        let generated = generate_credentials(&[])?;
+        let names: Vec<String> = (0..WORKERS).map(|k| format!("bench-{k}")).collect();
+        let generated = credentials::generate(&[], &names)?;
         let file = |name: &str, text: &str| -> anyhow::Result<std::path::PathBuf> {
             let path = dir.path().join(name);
             write_private(&path, text.as_bytes())?;
             Ok(path)
         };
-        let certificate = file("server.crt", &generated.certificate)?;
-        let key = file("server.key", &generated.key)?;
-        let worker = file("worker.token", &generated.tokens.worker)?;
-        let trainer = file("trainer.token", &generated.tokens.trainer)?;
+        let (certificate, key) = generated
+            .certificate
+            .context("a new set-up's certificate")?;
+        let certificate = file("server.crt", &certificate)?;
+        let key = file("server.key", &key)?;
+        let users = file("users", &generated.users.to_text())?;
+        let trainer = file(
+            "trainer.credentials",
+            generated
+                .trainer
+                .as_deref()
+                .context("the trainer's credentials")?,
+        )?;
+        let workers = generated
+            .workers
+            .iter()
+            .map(|(name, text)| file(&format!("{name}.credentials"), text))
+            .collect::<anyhow::Result<Vec<_>>>()?;
         let port = std::net::TcpListener::bind("127.0.0.1:0")?
             .local_addr()?
             .port();
@@ -75,8 +94,7 @@ impl Server {
             .arg("--cert")
             .arg(&certificate);
         command.arg("--key").arg(&key);
-        command.arg("--worker-token-file").arg(&worker);
-        command.arg("--trainer-token-file").arg(&trainer);
+        command.arg("--users").arg(&users);
         command.arg("--store").arg(dir.path().join("store"));
         let process = command
             .stdout(std::process::Stdio::null())
@@ -95,23 +113,31 @@ impl Server {
             process,
             address: format!("localhost:{port}"),
             certificate,
-            tokens: generated.tokens,
+            trainer,
+            workers,
             _dir: dir,
         })
     }
 
-    async fn connect(&self, role: Role, remote: &RemoteConfig) -> anyhow::Result<Connection> {
-        let token = match role {
-            Role::Worker => &self.tokens.worker,
-            Role::Trainer => &self.tokens.trainer,
+    fn credentials(&self, role: Role, worker: usize) -> anyhow::Result<Credentials> {
+        let path = match role {
+            Role::Worker => &self.workers[worker],
+            Role::Trainer => &self.trainer,
         };
-        let credentials = Credentials {
-            role,
-            token: token.clone(),
-            transport: Transport::Tls {
-                certificate: self.certificate.clone(),
-            },
+        let transport = Transport::Tls {
+            certificate: self.certificate.clone(),
         };
+        Ok(Credentials::read(path, role, transport)?)
+    }
+
+    /// A connection as the trainer, or as worker `worker`.
+    async fn connect(
+        &self,
+        role: Role,
+        worker: usize,
+        remote: &RemoteConfig,
+    ) -> anyhow::Result<Connection> {
+        let credentials = self.credentials(role, worker)?;
         Ok(nats::connect(&self.address, &credentials, remote, "bench").await?)
     }
 }
@@ -237,8 +263,8 @@ async fn stream_samples(
         .iter()
         .map(|b| b.segments.iter().map(|s| s.steps.len()).sum::<usize>())
         .sum();
-    let trainer = jetstream::new(server.connect(Role::Trainer, remote).await?.client);
-    let consumer = nats::sample_consumer(&trainer, remote, 0)
+    let trainer = jetstream::new(server.connect(Role::Trainer, 0, remote).await?.client);
+    let consumer = nats::sample_consumer(&trainer, remote, &mut FeedPosition::default())
         .await
         .map_err(anyhow::Error::msg)?;
     let mut messages = consumer.messages().await?;
@@ -247,7 +273,7 @@ async fn stream_samples(
     let round: u64 = rand::random();
     let mut pushers = Vec::new();
     for worker in 0..WORKERS {
-        let pusher = jetstream::new(server.connect(Role::Worker, remote).await?.client);
+        let pusher = jetstream::new(server.connect(Role::Worker, worker, remote).await?.client);
         let batches = batches.clone();
         pushers.push(tokio::spawn(async move {
             // This worker's share, sent as a worker sends its outbox.
@@ -277,7 +303,7 @@ async fn stream_samples(
             .context("the sample feed ended")?
             .map_err(|e| anyhow::anyhow!("the sample feed: {e}"))?;
         let decode = Instant::now();
-        let batch = SampleBatch::decode(message.payload.clone())?;
+        let batch = wire::decode_batch(&message.payload).map_err(anyhow::Error::msg)?;
         let runs = decoder.decode(&batch)?;
         decoding += decode.elapsed();
         received += runs.iter().map(|r| r.steps.len()).sum::<usize>();
@@ -307,21 +333,28 @@ async fn broadcast(
         .collect();
     let run = rand::random();
     let mut watchers = Vec::new();
-    for _ in 0..WORKERS {
-        let client = server.connect(Role::Worker, remote).await?.client;
+    for worker in 0..WORKERS {
+        let client = server.connect(Role::Worker, worker, remote).await?.client;
         watchers.push(client.subscribe(nats::WEIGHTS_SUBJECT).await?);
     }
-    let publisher = jetstream::new(server.connect(Role::Trainer, remote).await?.client);
+    let trainer = server.credentials(Role::Trainer, 0)?;
+    let Key::Signing(key) = &trainer.key else {
+        anyhow::bail!("the trainer's credentials hold no signing key");
+    };
+    let verifying = trainer.weights_key();
+    let publisher = jetstream::new(server.connect(Role::Trainer, 0, remote).await?.client);
     let mut latencies = Vec::new();
     let mut size = 0;
     for version in 1..=BROADCASTS as u64 {
         let message = weights::encode(run, version, shape, &tensors, (version, 0));
         size = message.encoded_len();
         let started = Instant::now();
-        nats::store_weights(&publisher, &message).await?;
+        nats::store_weights(&publisher, &message, key).await?;
         for watcher in &mut watchers {
             loop {
                 let got = watcher.next().await.context("the weights feed ended")?;
+                signing::verify_weights(&verifying, got.headers.as_ref(), &got.payload)
+                    .map_err(anyhow::Error::msg)?;
                 if Weights::decode(got.payload)?.version == version {
                     break;
                 }

@@ -7,10 +7,10 @@ use anyhow::Context;
 use clap::Args;
 use env::{LiveRacing, RealTimeEnv};
 use learn::run_folder::{write_atomically, write_private};
-use remote::nats::{ServerSetup, Tokens, read_token, server_config};
+use remote::credentials::{self, GeneratedCredentials, Users};
+use remote::server::{ServerSetup, server_config};
 use remote::{
-    Credentials, RemoteConfig, Role, WorkerEvent, WorkerLink, WorkerSettings, generate_credentials,
-    worker,
+    Credentials, RemoteConfig, Role, Transport, WorkerEvent, WorkerLink, WorkerSettings, worker,
 };
 
 use crate::config::Config;
@@ -18,10 +18,10 @@ use crate::config::Config;
 /// How to reach the server and be let in: flags over `[remote]`.
 #[derive(Args, Debug, Clone)]
 pub struct ConnectionArgs {
-    /// This peer's token file: the worker token on a worker, the trainer token on the trainer
-    /// (overrides `[remote] token_file`; `RTRL_TOKEN` wins over both).
+    /// This peer's credentials file, from `rtrl serve --gen-cert`: the worker's own on a
+    /// worker, `trainer.credentials` on the trainer (overrides `[remote] credentials`).
     #[arg(long, value_name = "FILE")]
-    pub token_file: Option<PathBuf>,
+    pub credentials: Option<PathBuf>,
     /// The server's certificate, PEM (overrides `[remote] cert`).
     #[arg(long, value_name = "FILE")]
     pub cert: Option<PathBuf>,
@@ -32,8 +32,8 @@ pub struct ConnectionArgs {
 
 impl ConnectionArgs {
     pub fn apply(&self, remote: &mut RemoteConfig) {
-        if let Some(token) = &self.token_file {
-            remote.token_file = Some(token.clone());
+        if let Some(credentials) = &self.credentials {
+            remote.credentials = Some(credentials.clone());
         }
         if let Some(cert) = &self.cert {
             remote.cert = Some(cert.clone());
@@ -52,25 +52,28 @@ pub struct ServeArgs {
     /// The server's private key, PEM (overrides `[remote] key`).
     #[arg(long, value_name = "FILE")]
     key: Option<PathBuf>,
-    /// The workers' token file (overrides `[remote] worker_token_file`).
+    /// The users file: a line per user the server admits (overrides `[remote] users`).
     #[arg(long, value_name = "FILE")]
-    worker_token_file: Option<PathBuf>,
-    /// The trainer's token file (overrides `[remote] trainer_token_file`).
-    #[arg(long, value_name = "FILE")]
-    trainer_token_file: Option<PathBuf>,
+    users: Option<PathBuf>,
     /// The folder of the server's config and JetStream's files (overrides `[remote] store`).
     #[arg(long, value_name = "DIR")]
     store: Option<PathBuf>,
     /// Plain text instead of TLS: loopback only.
     #[arg(long)]
     insecure: bool,
-    /// Write a self-signed certificate, its key and a token per role into DIR, then exit.
+    /// Write a set-up into DIR, then exit: a self-signed certificate and its key, the users
+    /// file, the trainer's credentials (its token and signing key) and each worker's. On a DIR
+    /// that has a set-up, add the --worker names to it.
     #[arg(long, value_name = "DIR")]
     gen_cert: Option<PathBuf>,
     /// With --gen-cert: a host name or address the certificate is valid for (besides
-    /// localhost and 127.0.0.1); repeat for several.
+    /// localhost and 127.0.0.1), the one workers dial; repeat for several.
     #[arg(long = "host", value_name = "NAME")]
     hosts: Vec<String>,
+    /// With --gen-cert: a worker machine's name (its own user, account and credentials file
+    /// NAME.credentials); repeat for several [default: one named "worker"].
+    #[arg(long = "worker", value_name = "NAME")]
+    workers: Vec<String>,
 }
 
 #[derive(Args, Debug)]
@@ -78,7 +81,8 @@ pub struct WorkerArgs {
     /// The NATS server, host:port (overrides `[remote] server`).
     #[arg(long)]
     server: Option<String>,
-    /// This worker's name in the trainer's reports [default: HOST-PID].
+    /// This worker's name in its own logs and hello [default: its credentials' user, the
+    /// name the trainer reports it by].
     #[arg(long)]
     name: Option<String>,
     /// Drive the live game (this machine's `[live]` config) instead of the synthetic env.
@@ -105,30 +109,18 @@ fn given<'a>(flag: &'a Option<PathBuf>, key: &'a Option<PathBuf>) -> Option<&'a 
 /// permissions, TLS, every limit) into the store folder and becomes `nats-server` with it.
 pub fn serve(args: ServeArgs, config: &Config) -> anyhow::Result<()> {
     if let Some(dir) = &args.gen_cert {
-        return write_credentials(dir, &args.hosts);
+        return write_credentials(dir, &args.hosts, &args.workers);
     }
     let remote = &config.remote;
     let listen = args.listen.clone().unwrap_or_else(|| remote.listen.clone());
-    let token = |flag, key, role: &str| -> anyhow::Result<String> {
-        let path = given(flag, key).with_context(|| {
-            format!(
-                "the {role} token: set [remote] {role}_token_file (or --{role}-token-file); \
-                 `rtrl serve --gen-cert DIR` writes one per role"
-            )
-        })?;
-        Ok(read_token(path)?)
-    };
-    let tokens = Tokens {
-        worker: token(&args.worker_token_file, &remote.worker_token_file, "worker")?,
-        trainer: token(
-            &args.trainer_token_file,
-            &remote.trainer_token_file,
-            "trainer",
-        )?,
-    };
+    let users_file = given(&args.users, &remote.users).context(
+        "the users file: set [remote] users (or --users); `rtrl serve --gen-cert DIR` writes one",
+    )?;
+    let users = Users::read(users_file)?;
     anyhow::ensure!(
-        tokens.worker != tokens.trainer,
-        "the worker and trainer tokens are the same: a worker could act as the trainer"
+        !users.workers.is_empty(),
+        "{} admits no worker: add one with `rtrl serve --gen-cert DIR --worker NAME`",
+        users_file.display()
     );
     let tls = if args.insecure {
         None
@@ -146,18 +138,19 @@ pub fn serve(args: ServeArgs, config: &Config) -> anyhow::Result<()> {
     };
     let store = absolute(args.store.as_deref().unwrap_or(&remote.store))?;
     std::fs::create_dir_all(&store).with_context(|| format!("creating {}", store.display()))?;
+    let workers = users.workers.len();
     let setup = ServerSetup {
         listen: listen.clone(),
         tls,
-        tokens,
+        users,
         store: store.join("jetstream"),
     };
     let server_file = store.join("nats.conf");
-    // It holds both tokens: readable by the owner only.
+    // It holds every token: readable by the owner only.
     write_private(&server_file, server_config(&setup, remote)?.as_bytes())?;
     println!(
-        "rtrl serve: NATS on {listen} ({}), messages up to {} MiB, samples kept up to {} MiB, \
-         config {}",
+        "rtrl serve: NATS on {listen} ({}), the trainer and {workers} worker(s), messages up to \
+         {} MiB, samples kept up to {} MiB, config {}",
         if args.insecure {
             "plain text, loopback"
         } else {
@@ -200,25 +193,59 @@ fn run_nats_server(program: &Path, server_file: &Path) -> anyhow::Result<()> {
     }
 }
 
-/// `--gen-cert DIR`: server.crt, server.key and a token per role, the key and the tokens
-/// readable by the owner only.
-fn write_credentials(dir: &Path, hosts: &[String]) -> anyhow::Result<()> {
+const USERS_FILE: &str = "users";
+const TRAINER_CREDENTIALS: &str = "trainer.credentials";
+
+/// `--gen-cert DIR`: a new set-up (server.crt, server.key, the users file, trainer.credentials
+/// and NAME.credentials per worker), or, where DIR has one, the `workers` added to it. Keys,
+/// tokens and credentials are readable by the owner only.
+fn write_credentials(dir: &Path, hosts: &[String], workers: &[String]) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let generated = generate_credentials(hosts)?;
-    let files = [
-        ("server.crt", generated.certificate, false),
-        ("server.key", generated.key, true),
-        (
-            "worker.token",
-            format!("{}\n", generated.tokens.worker),
-            true,
-        ),
-        (
-            "trainer.token",
-            format!("{}\n", generated.tokens.trainer),
-            true,
-        ),
-    ];
+    let users_file = dir.join(USERS_FILE);
+    let adding = users_file.exists();
+    let generated = if adding {
+        anyhow::ensure!(
+            !workers.is_empty(),
+            "{} has a set-up: name the workers to add with --worker NAME (a new set-up needs an \
+             empty folder)",
+            dir.display()
+        );
+        anyhow::ensure!(
+            hosts.is_empty(),
+            "{} has a certificate already: --host is for a new set-up",
+            dir.display()
+        );
+        let trainer = Credentials::read(
+            &dir.join(TRAINER_CREDENTIALS),
+            Role::Trainer,
+            Transport::Insecure,
+        )?;
+        credentials::add_workers(Users::read(&users_file)?, &trainer.weights_key(), workers)?
+    } else {
+        let workers = if workers.is_empty() {
+            vec!["worker".to_string()]
+        } else {
+            workers.to_vec()
+        };
+        credentials::generate(hosts, &workers)?
+    };
+    let GeneratedCredentials {
+        certificate,
+        users,
+        trainer,
+        workers,
+    } = generated;
+    let mut files: Vec<(String, String, bool)> = Vec::new();
+    if let Some((certificate, key)) = certificate {
+        files.push(("server.crt".into(), certificate, false));
+        files.push(("server.key".into(), key, true));
+    }
+    if let Some(trainer) = trainer {
+        files.push((TRAINER_CREDENTIALS.into(), trainer, true));
+    }
+    for (name, text) in &workers {
+        files.push((format!("{name}.credentials"), text.clone(), true));
+    }
     for (name, _, _) in &files {
         let path = dir.join(name);
         anyhow::ensure!(
@@ -227,30 +254,43 @@ fn write_credentials(dir: &Path, hosts: &[String]) -> anyhow::Result<()> {
             path.display()
         );
     }
-    for (name, text, secret) in files {
+    for (name, text, secret) in &files {
         let path = dir.join(name);
-        if secret {
+        if *secret {
             write_private(&path, text.as_bytes())?;
         } else {
             write_atomically(&path, text.as_bytes())?;
         }
     }
-    let names = ["localhost", "127.0.0.1"]
+    // The users file last: a worker is admitted once its credentials exist.
+    write_private(&users_file, users.to_text().as_bytes())?;
+    let names: Vec<&str> = workers.iter().map(|(name, _)| name.as_str()).collect();
+    let d = dir.display();
+    if adding {
+        println!(
+            "added worker(s) {} to {d}/users; restart rtrl serve to admit them.\n\
+             each worker: copy server.crt and its NAME.credentials, then \
+             --server HOST:4222 --cert server.crt --credentials NAME.credentials",
+            names.join(", ")
+        );
+        return Ok(());
+    }
+    let hosts = ["localhost", "127.0.0.1"]
         .iter()
         .map(|s| s.to_string())
         .chain(hosts.iter().cloned())
         .collect::<Vec<_>>()
         .join(", ");
     println!(
-        "wrote {0}/server.crt (valid for {names}), {0}/server.key, {0}/worker.token and \
-         {0}/trainer.token.\n\
-         server:  rtrl serve --cert {0}/server.crt --key {0}/server.key \
-         --worker-token-file {0}/worker.token --trainer-token-file {0}/trainer.token\n\
-         trainer: copy server.crt and trainer.token, then --server HOST:4222 --cert server.crt \
-         --token-file trainer.token\n\
-         workers: copy server.crt and worker.token, then --server HOST:4222 --cert server.crt \
-         --token-file worker.token",
-        dir.display()
+        "wrote {d}/server.crt (valid for {hosts}), {d}/server.key, {d}/users (the trainer and \
+         {workers}), {d}/{TRAINER_CREDENTIALS} and a NAME.credentials per worker.\n\
+         server:  rtrl serve --cert {d}/server.crt --key {d}/server.key --users {d}/users\n\
+         trainer: copy server.crt and {TRAINER_CREDENTIALS}, then --server HOST:4222 --cert \
+         server.crt --credentials {TRAINER_CREDENTIALS}\n\
+         workers: copy server.crt and that worker's NAME.credentials (to that machine only), \
+         then --server HOST:4222 --cert server.crt --credentials NAME.credentials\n\
+         revoke a worker: delete its line in {d}/users and restart rtrl serve",
+        workers = names.join(", ")
     );
     Ok(())
 }
@@ -267,15 +307,15 @@ pub fn worker(args: WorkerArgs, config: &Config) -> anyhow::Result<()> {
             "--max-rate {rate} must be positive"
         );
     }
-    let name = args.name.clone().unwrap_or_else(|| {
-        let host = std::fs::read_to_string("/etc/hostname")
-            .map(|h| h.trim().to_owned())
-            .unwrap_or_else(|_| std::env::var("COMPUTERNAME").unwrap_or_else(|_| "worker".into()));
-        format!("{host}-{}", std::process::id())
-    });
+    let credentials = Credentials::load(&remote, Role::Worker, args.connection.insecure)?;
+    // The trainer knows a worker by its user (the server tells it); the name labels its logs.
+    let name = args
+        .name
+        .clone()
+        .unwrap_or_else(|| credentials.user.clone());
     let link = WorkerLink::Nats {
         server: remote.server.clone(),
-        credentials: Credentials::load(&remote, Role::Worker, args.connection.insecure)?,
+        credentials: Box::new(credentials),
     };
     let server = remote.server.clone();
     let settings = WorkerSettings {

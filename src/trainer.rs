@@ -75,7 +75,7 @@ pub fn trainer(args: TrainerArgs, config: &Config) -> anyhow::Result<()> {
     );
     let link = TrainerLink::Nats {
         server: remote.server.clone(),
-        credentials,
+        credentials: Box::new(credentials),
     };
     let settings = TrainerSettings {
         name: format!("trainer-{}", std::process::id()),

@@ -356,18 +356,18 @@ fn replay_with_a_path_earns_the_rewards_the_recorded_drive_earned() {
 }
 
 #[test]
-fn an_empty_token_variable_is_refused_by_name() {
+fn a_worker_without_credentials_says_where_they_come_from() {
     let out = Command::new(env!("CARGO_BIN_EXE_rtrl"))
         .args(["worker", "--insecure", "--server", "127.0.0.1:1"])
         .env_remove("RTRL_CONFIG")
-        .env("RTRL_TOKEN", "")
         .output()
         .unwrap();
     assert!(!out.status.success());
     let stderr = text(&out.stderr);
     assert!(
-        stderr.contains("the token from RTRL_TOKEN must be at least 16 printable characters")
-            && stderr.contains("(it has 0)"),
+        stderr.contains("no credentials: set [remote] credentials (or --credentials)")
+            && stderr.contains("rtrl serve --gen-cert DIR"),
         "{stderr}"
     );
 }
+

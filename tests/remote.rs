@@ -57,7 +57,11 @@ fn setup_with_sim(dir: &Path, train: &str, sim: &str) -> String {
         .collect();
     let train = train_lines.join("\n");
     let creds = dir.join("creds");
-    let out = rtrl(&["serve", "--gen-cert", creds.to_str().unwrap()]);
+    let mut gen_cert = vec!["serve", "--gen-cert", creds.to_str().unwrap()];
+    for name in WORKERS {
+        gen_cert.extend(["--worker", name]);
+    }
+    let out = rtrl(&gen_cert);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let config = dir.join("remote.toml");
     std::fs::write(
@@ -79,8 +83,7 @@ report_every = 100
 [remote]
 cert = \"{creds}/server.crt\"
 key = \"{creds}/server.key\"
-worker_token_file = \"{creds}/worker.token\"
-trainer_token_file = \"{creds}/trainer.token\"
+users = \"{creds}/users\"
 store = \"{store}\"
 publish_every = 150
 batch_steps = 50
@@ -94,17 +97,21 @@ backoff_max = 1.0
     config.to_str().unwrap().to_owned()
 }
 
-fn token(config: &str, role: Role) -> String {
+/// The workers the tests' set-ups admit, each with its own credentials.
+const WORKERS: [&str; 6] = ["w", "w1", "w2", "survivor", "doomed", "reborn"];
+
+/// The credentials file of `user` (a worker's name, or `trainer`) in the set-up of `config`.
+fn credentials(config: &str, user: &str) -> String {
     let creds = Path::new(config).parent().unwrap().join("creds");
     creds
-        .join(format!("{}.token", role.user()))
+        .join(format!("{user}.credentials"))
         .display()
         .to_string()
 }
 
 fn start_worker(config: &str, port: u16, name: &str, seed: &str, extra: &[&str]) -> Spawned {
     let server = format!("localhost:{port}");
-    let token = token(config, Role::Worker);
+    let token = credentials(config, name);
     let mut args = vec![
         "--config",
         config,
@@ -115,10 +122,8 @@ fn start_worker(config: &str, port: u16, name: &str, seed: &str, extra: &[&str])
         "worker",
         "--server",
         &server,
-        "--token-file",
+        "--credentials",
         &token,
-        "--name",
-        name,
         "--max-rate",
         "120",
     ];
@@ -128,7 +133,7 @@ fn start_worker(config: &str, port: u16, name: &str, seed: &str, extra: &[&str])
 
 fn start_trainer(config: &str, port: u16, run: &Path, resume: bool) -> Spawned {
     let server = format!("localhost:{port}");
-    let token = token(config, Role::Trainer);
+    let token = credentials(config, "trainer");
     let folder = if resume { "--resume" } else { "--out" };
     Spawned::start(&[
         "--config",
@@ -138,7 +143,7 @@ fn start_trainer(config: &str, port: u16, run: &Path, resume: bool) -> Spawned {
         "trainer",
         "--server",
         &server,
-        "--token-file",
+        "--credentials",
         &token,
         folder,
         run.to_str().unwrap(),
@@ -413,46 +418,63 @@ fn a_trainer_stopped_by_a_server_that_refuses_it_saves_what_it_learnt() {
 }
 
 #[test]
-fn a_worker_with_the_trainer_token_or_a_wrong_one_is_refused() {
+fn a_worker_with_the_trainers_credentials_or_a_wrong_token_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let config = setup(dir.path(), "");
     let port = free_port();
     let mut server = start_server(&config, port, &[]);
-    let wrong = dir.path().join("wrong-token");
-    std::fs::write(&wrong, "0123456789abcdef0123456789abcdef\n").unwrap();
     let address = format!("localhost:{port}");
-    for token in [token(&config, Role::Trainer), wrong.display().to_string()] {
+    let run_worker = |credentials: &str| {
         let out = rtrl(&[
             "--config",
             &config,
             "worker",
             "--server",
             &address,
-            "--token-file",
-            &token,
+            "--credentials",
+            credentials,
             "--episodes",
             "1",
         ]);
         assert!(!out.status.success());
-        let stderr = text(&out.stderr);
-        assert!(
-            stderr.contains("refused this client's worker token"),
-            "{stderr}"
-        );
-    }
+        text(&out.stderr)
+    };
+    let stderr = run_worker(&credentials(&config, "trainer"));
+    assert!(
+        stderr.contains("these are the trainer's credentials"),
+        "{stderr}"
+    );
+    // The worker's own file with another token: the server refuses it.
+    let own = std::fs::read_to_string(credentials(&config, "w")).unwrap();
+    let token = own
+        .lines()
+        .find_map(|line| line.strip_prefix("token = "))
+        .unwrap();
+    let wrong = dir.path().join("wrong.credentials");
+    learn::run_folder::write_private(
+        &wrong,
+        own.replace(token, "\"0123456789abcdef0123456789abcdef\"")
+            .as_bytes(),
+    )
+    .unwrap();
+    let stderr = run_worker(wrong.to_str().unwrap());
+    assert!(stderr.contains("refused worker \"w\""), "{stderr}");
     assert!(server.process.interrupt().success());
 }
 
-/// A client of the server in `config` as `role`.
-async fn connect(config: &str, port: u16, role: Role) -> Connection {
+/// A client of the server in `config` as `user` (`trainer` or a worker's name).
+async fn connect(config: &str, port: u16, user: &str) -> Connection {
     let creds = Path::new(config).parent().unwrap().join("creds");
-    let credentials = Credentials {
-        role,
-        token: nats::read_token(Path::new(&token(config, role))).unwrap(),
-        transport: Transport::Tls {
-            certificate: creds.join("server.crt"),
-        },
+    let role = if user == "trainer" {
+        Role::Trainer
+    } else {
+        Role::Worker
     };
+    let transport = Transport::Tls {
+        certificate: creds.join("server.crt"),
+    };
+    let credentials =
+        Credentials::read(Path::new(&credentials(config, user)), role, transport).unwrap();
     let address = format!("localhost:{port}");
     nats::connect(&address, &credentials, &RemoteConfig::default(), "probe")
         .await
@@ -486,12 +508,12 @@ fn a_worker_credential_cannot_publish_weights_consume_samples_or_read_the_traine
     let mut server = start_server(&config, port, &[]);
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
-        let trainer = connect(&config, port, Role::Trainer).await.client;
+        let trainer = connect(&config, port, "trainer").await.client;
         let trainer_js = jetstream::new(trainer.clone());
         nats::declare_streams(&trainer_js, &RemoteConfig::default())
             .await
             .unwrap();
-        let worker = connect(&config, port, Role::Worker).await.client;
+        let worker = connect(&config, port, "w").await.client;
         let worker_js = jetstream::new(worker.clone());
         // What a worker may do: store samples.
         let (sample, _) = batch("w", true);
@@ -501,6 +523,7 @@ fn a_worker_credential_cannot_publish_weights_consume_samples_or_read_the_traine
         // Snooping subscriptions: the samples' subject and the trainer's inbox.
         let mut samples = worker.subscribe(nats::SAMPLES_SUBJECT).await.unwrap();
         let mut inbox = worker.subscribe("_INBOX.trainer.>").await.unwrap();
+        let mut other_inbox = worker.subscribe("_INBOX.w1.>").await.unwrap();
         // Weights from a worker: refused, so never stored.
         let forged = remote::weights::encode(
             7,
@@ -515,9 +538,10 @@ fn a_worker_credential_cannot_publish_weights_consume_samples_or_read_the_traine
             &[],
             (0, 0),
         );
+        let own_key = remote::signing::SigningKey::from_bytes(&[1; 32]);
         let refused = tokio::time::timeout(
             Duration::from_secs(15),
-            nats::store_weights(&worker_js, &forged),
+            nats::store_weights(&worker_js, &forged, &own_key),
         )
         .await;
         assert!(
@@ -537,7 +561,11 @@ fn a_worker_credential_cannot_publish_weights_consume_samples_or_read_the_traine
         // A consumer of the samples: refused.
         let consumer = tokio::time::timeout(
             Duration::from_secs(15),
-            nats::sample_consumer(&worker_js, &RemoteConfig::default(), 0),
+            nats::sample_consumer(
+                &worker_js,
+                &RemoteConfig::default(),
+                &mut Default::default(),
+            ),
         )
         .await;
         assert!(
@@ -545,9 +573,13 @@ fn a_worker_credential_cannot_publish_weights_consume_samples_or_read_the_traine
             "a worker made a consumer of the samples"
         );
         // The trainer reads the sample (its inbox busy), the worker's snoops get nothing.
-        let trainer_consumer = nats::sample_consumer(&trainer_js, &RemoteConfig::default(), 0)
-            .await
-            .unwrap();
+        let trainer_consumer = nats::sample_consumer(
+            &trainer_js,
+            &RemoteConfig::default(),
+            &mut Default::default(),
+        )
+        .await
+        .unwrap();
         let mut feed = trainer_consumer.messages().await.unwrap();
         let read = feed.next().await.unwrap().unwrap();
         assert_eq!(SampleBatch::decode(read.payload.clone()).unwrap(), sample);
@@ -559,6 +591,7 @@ fn a_worker_credential_cannot_publish_weights_consume_samples_or_read_the_traine
             tokio::select! {
                 message = samples.next() => message,
                 message = inbox.next() => message,
+                message = other_inbox.next() => message,
             }
         })
         .await;
@@ -580,7 +613,7 @@ fn idle_connections_and_hostile_clients_leave_a_trainer_and_a_worker_working() {
     // A worker's credential sending what is no sample batch, and batches of another protocol.
     let runtime = tokio::runtime::Runtime::new().unwrap();
     let hostile = runtime.block_on(async {
-        let worker = connect(&config, port, Role::Worker).await.client;
+        let worker = connect(&config, port, "w").await.client;
         worker
             .publish_with_headers(
                 nats::SAMPLES_SUBJECT,

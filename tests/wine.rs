@@ -231,8 +231,25 @@ fn a_windows_live_worker_feeds_a_linux_trainer_through_a_tls_nats_server() {
     let dir = tempfile::tempdir().unwrap();
     // The credentials are written by the Windows program (atomic writes on Windows).
     let creds = dir.path().join("creds");
-    let made = windows_output(&["serve", "--gen-cert", &windows_path(&creds)]);
+    let made = windows_output(&[
+        "serve",
+        "--gen-cert",
+        &windows_path(&creds),
+        "--worker",
+        "windows",
+    ]);
     assert!(made.status.success(), "{}", text(&made.stderr));
+    // Wine writes files with the Linux umask's mode; the Linux side reads secrets only when
+    // they are the owner's alone, as a user who copied them would make them.
+    for file in [
+        "server.key",
+        "users",
+        "trainer.credentials",
+        "windows.credentials",
+    ] {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(creds.join(file), std::fs::Permissions::from_mode(0o600)).unwrap();
+    }
     let store = dir.path().join("store");
     let store = store.to_str().unwrap();
     let remote = |creds: &str, sep: &str| {
@@ -249,8 +266,7 @@ report_every = 100
 [remote]
 cert = \"{creds}{sep}server.crt\"
 key = \"{creds}{sep}server.key\"
-worker_token_file = \"{creds}{sep}worker.token\"
-trainer_token_file = \"{creds}{sep}trainer.token\"
+users = \"{creds}{sep}users\"
 store = \"{store}\"
 publish_every = 25
 batch_steps = 25
@@ -266,7 +282,7 @@ swap = \"immediate\"
     let port = free_port();
     let _server = start_server(linux_config, port, &[]);
     let server_address = format!("localhost:{port}");
-    let trainer_token = creds.join("trainer.token");
+    let trainer_token = creds.join("trainer.credentials");
     let run = dir.path().join("run");
     let mut trainer = Spawned::start(&[
         "--config",
@@ -276,7 +292,7 @@ swap = \"immediate\"
         "trainer",
         "--server",
         &server_address,
-        "--token-file",
+        "--credentials",
         trainer_token.to_str().unwrap(),
         "--out",
         run.to_str().unwrap(),
@@ -302,10 +318,8 @@ swap = \"immediate\"
         "--live",
         "--server",
         &server_address,
-        "--token-file",
-        &windows_path(&creds.join("worker.token")),
-        "--name",
-        "windows",
+        "--credentials",
+        &windows_path(&creds.join("windows.credentials")),
     ]));
     let status = trainer.wait_fed_by(&mut worker, Duration::from_secs(240));
     assert!(status.success(), "{:#?}", trainer.lines());

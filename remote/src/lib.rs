@@ -1,10 +1,12 @@
 //! Remote training: workers next to the game stream samples, one trainer (a GPU
 //! server) learns from all of them and sends policy weights back, through a NATS server both
-//! can reach (`rtrl serve` runs `nats-server`). TLS (rustls), a credential per role, typed
-//! protobuf messages (`proto/rtrl.proto`), a size limit on every message and a byte limit on
-//! the samples' stream.
+//! can reach (`rtrl serve` runs `nats-server`). TLS (rustls), an account and a credential per
+//! worker, weights signed by the trainer, typed protobuf messages (`proto/rtrl.proto`), a size
+//! limit on every message and a byte limit on the samples' stream.
 //!
-//! - [`nats`]: subjects and streams, credentials, the server's config, connecting.
+//! - [`credentials`]: users, tokens and the trainer's signing key; [`server`]: the server's
+//!   config (its accounts); [`signing`]: the trainer's signatures.
+//! - [`nats`]: subjects and streams, connecting, hello.
 //! - [`link`]: how a worker and a trainer reach each other: NATS, or channels in one process
 //!   (`rtrl train --live`).
 //! - [`worker`]: `rtrl worker`, an env driven with the newest weights it has, its samples
@@ -12,22 +14,26 @@
 //! - [`trainer`]: `rtrl trainer`, the replay memory rebuilt from the samples, updates, weight
 //!   broadcasts ([`weights`]) and checkpoints.
 
+pub mod credentials;
 pub mod link;
 pub mod nats;
 pub mod samples;
+pub mod server;
+pub mod signing;
 #[cfg(feature = "trainer")]
 pub mod trainer;
 pub mod weights;
+pub mod wire;
 pub mod worker;
 
 use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+pub use credentials::{Credentials, Role, Transport, new_token};
 pub use link::WorkerLink;
 #[cfg(feature = "trainer")]
 pub use link::{TrainerLink, in_process};
-pub use nats::{Credentials, Role, Transport, generate_credentials, new_token};
 pub use samples::{SampleDecoder, SampleEncoder};
 #[cfg(feature = "trainer")]
 pub use trainer::RemoteTrainer;
@@ -41,8 +47,9 @@ pub mod proto {
 
 /// The protocol version of every hello, sample batch and weights message; bump it on any
 /// change an older peer would misread. (2: NATS instead of rtrl's gRPC relay; 3: evaluation
-/// episodes, which carry the weights they were driven with.)
-pub const PROTOCOL: u32 = 3;
+/// episodes, which carry the weights they were driven with; 4: accounts per worker, weights
+/// and hello answers signed by the trainer.)
+pub const PROTOCOL: u32 = 4;
 /// This build's version, for messages.
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 
@@ -69,12 +76,11 @@ pub struct RemoteConfig {
     /// The server `rtrl trainer` and `rtrl worker` connect to (host:port; the host must be a
     /// name or address in the server's certificate).
     pub server: String,
-    /// The file holding this peer's token (one line): the worker token on a worker, the
-    /// trainer token on the trainer. `RTRL_TOKEN` in the environment wins.
-    pub token_file: Option<PathBuf>,
-    /// `rtrl serve` only: the token files of the two roles.
-    pub worker_token_file: Option<PathBuf>,
-    pub trainer_token_file: Option<PathBuf>,
+    /// This peer's credentials file (`rtrl serve --gen-cert` writes one per peer): a worker's
+    /// on a worker, the trainer's on the trainer.
+    pub credentials: Option<PathBuf>,
+    /// `rtrl serve` only: the users file, a line per user it admits.
+    pub users: Option<PathBuf>,
     /// The server's certificate (PEM): the server presents it, the others trust it.
     pub cert: Option<PathBuf>,
     /// The server's private key (PEM), `rtrl serve` only.
@@ -91,6 +97,9 @@ pub struct RemoteConfig {
     pub queue_bytes: usize,
     /// Connections the server takes at once.
     pub max_connections: usize,
+    /// Connections each account (the trainer's, each worker's) takes at once: no worker's
+    /// credential can take every slot.
+    pub max_connections_per_account: usize,
     /// Seconds a new connection has to finish TLS and authenticate before it is closed.
     pub auth_timeout: f64,
     /// Seconds a write to a client may take before the server closes it (a stalled reader).
@@ -120,9 +129,8 @@ impl Default for RemoteConfig {
         Self {
             listen: "0.0.0.0:4222".into(),
             server: "localhost:4222".into(),
-            token_file: None,
-            worker_token_file: None,
-            trainer_token_file: None,
+            credentials: None,
+            users: None,
             cert: None,
             key: None,
             store: "rtrl-serve".into(),
@@ -130,6 +138,7 @@ impl Default for RemoteConfig {
             max_message_bytes: NATS_MAX_PAYLOAD,
             queue_bytes: 256 << 20,
             max_connections: 1024,
+            max_connections_per_account: 64,
             auth_timeout: 2.0,
             write_deadline: 10.0,
             worker_buffer_steps: 100_000,
@@ -161,10 +170,13 @@ impl RemoteConfig {
             || self.batch_steps == 0
             || self.publish_every == 0
             || self.max_connections == 0
+            || self.max_connections_per_account == 0
+            || self.max_connections_per_account > self.max_connections
         {
             return Err(RemoteError::Setup(
-                "[remote] worker_buffer_steps, batch_steps, publish_every and max_connections \
-                 must be positive"
+                "[remote] worker_buffer_steps, batch_steps, publish_every, max_connections and \
+                 max_connections_per_account must be positive, the last at most \
+                 max_connections"
                     .into(),
             ));
         }
@@ -203,10 +215,14 @@ pub enum RemoteError {
         source: std::io::Error,
     },
     #[error(
-        "the server at {address} refused this client's {role} token (check token_file / \
-         RTRL_TOKEN: a {role} needs the {role} token)"
+        "the server at {address} refused {role} {user:?} (its token is not in the server's \
+         users file: revoked, or credentials of another set-up)"
     )]
-    Unauthenticated { address: String, role: &'static str },
+    Unauthenticated {
+        address: String,
+        role: Role,
+        user: String,
+    },
     #[error(
         "protocol mismatch: this rtrl {ours_version} speaks protocol {ours}, the trainer \
          (rtrl {theirs_version}) {theirs}: run the same rtrl version on every machine"
@@ -233,6 +249,21 @@ pub enum RemoteError {
     #[cfg(feature = "trainer")]
     #[error(transparent)]
     Checkpoint(#[from] learn::CheckpointError),
+}
+
+/// A peer's string as logs and messages show it: at most 64 characters, control characters
+/// escaped, so that no peer can flood a log or forge its lines.
+pub fn truncated(text: &str) -> String {
+    const SHOWN: usize = 64;
+    let mut shown: String = text
+        .chars()
+        .take(SHOWN)
+        .flat_map(char::escape_debug)
+        .collect();
+    if text.chars().nth(SHOWN).is_some() {
+        shown.push('…');
+    }
+    shown
 }
 
 impl RemoteError {

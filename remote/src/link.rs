@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use tokio::sync::{mpsc, watch};
 
-use super::nats::Credentials;
+use super::credentials::Credentials;
 use super::proto::{SampleBatch, Weights};
 
 /// A worker's way to its trainer.
@@ -14,7 +14,7 @@ pub enum WorkerLink {
     /// Through the NATS server at `server` (host:port).
     Nats {
         server: String,
-        credentials: Credentials,
+        credentials: Box<Credentials>,
     },
     InProcess(InProcessWorker),
 }
@@ -25,7 +25,7 @@ pub enum TrainerLink {
     /// Through the NATS server at `server` (host:port).
     Nats {
         server: String,
-        credentials: Credentials,
+        credentials: Box<Credentials>,
     },
     InProcess(InProcessTrainer),
 }

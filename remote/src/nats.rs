@@ -6,14 +6,15 @@
 //!   its checkpoint holds, so a restart loses nothing the stream still has.
 //! - Weights: the trainer publishes [`Weights`] on `rtrl.weights`, kept by `RTRL_WEIGHTS` (one
 //!   message): a worker that joins reads the newest at once (a direct get), then each new one.
-//! - Hello: a worker's request on `rtrl.hello`, answered by the trainer: the protocols must match.
-//! - Credentials per role (NATS users `worker` and `trainer`, a token each): workers may publish
-//!   samples and read weights; only the trainer may publish weights and consume samples. Each
-//!   role's replies come to its own inbox prefix, which the other role cannot read.
+//! - Hello: a worker's request on `rtrl.hello`, answered by the trainer with its run and
+//!   protocol, signed: the protocols must match, and the worker applies weights of that run.
+//! - Accounts ([`crate::server`]): the trainer's account owns the streams; each worker has an
+//!   account of its own that imports only its samples subject, its hello, the weights and
+//!   their newest message, so that no subject a worker names, reply subjects included, reaches
+//!   into the trainer's account.
 //! - TLS with the server's certificate; plain text on loopback only.
 
-use std::net::{IpAddr, ToSocketAddrs};
-use std::path::{Path, PathBuf};
+use std::net::ToSocketAddrs;
 use std::time::Duration;
 
 use async_nats::jetstream::context::PublishError;
@@ -23,9 +24,11 @@ use async_nats::{ConnectErrorKind, Event, HeaderMap};
 use prost::Message;
 use tokio::sync::mpsc;
 
+use super::credentials::{Credentials, Transport};
 use super::proto::{HelloReply, HelloRequest, SampleBatch, Weights};
-use super::{PROTOCOL, RemoteConfig, RemoteError, VERSION};
+use super::{PROTOCOL, RemoteConfig, RemoteError, VERSION, signing};
 
+/// A worker's samples subject in its own account (`rtrl.samples.NAME` in the trainer's).
 pub const SAMPLES_SUBJECT: &str = "rtrl.samples";
 pub const SAMPLES_STREAM: &str = "RTRL_SAMPLES";
 pub const WEIGHTS_SUBJECT: &str = "rtrl.weights";
@@ -36,119 +39,8 @@ pub const TRAINER_CONSUMER: &str = "trainer";
 /// Every sample batch and every weights message says which protocol it speaks.
 pub const PROTOCOL_HEADER: &str = "Rtrl-Protocol";
 
-/// Who a peer is to the server: what its credential lets it do.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Role {
-    /// Publishes samples, reads weights.
-    Worker,
-    /// Consumes samples, publishes weights, declares the streams.
-    Trainer,
-}
-
-impl Role {
-    /// The role's NATS user.
-    pub fn user(self) -> &'static str {
-        match self {
-            Role::Worker => "worker",
-            Role::Trainer => "trainer",
-        }
-    }
-
-    fn inbox_prefix(self) -> String {
-        format!("_INBOX.{}", self.user())
-    }
-}
-
-/// How the bytes travel.
-#[derive(Clone, Debug)]
-pub enum Transport {
-    /// TLS, trusting the server's certificate (PEM file).
-    Tls { certificate: PathBuf },
-    /// Plain text, loopback only (`--insecure`): tests and a single machine.
-    Insecure,
-}
-
-/// What a peer needs to talk to the server: its role's token and the transport.
-#[derive(Clone, Debug)]
-pub struct Credentials {
-    pub role: Role,
-    pub token: String,
-    pub transport: Transport,
-}
-
-/// The environment variable that holds the token (wins over `token_file`).
-pub const TOKEN_VARIABLE: &str = "RTRL_TOKEN";
-
-fn read(path: &Path) -> Result<String, RemoteError> {
-    std::fs::read_to_string(path).map_err(|source| RemoteError::Read {
-        path: path.into(),
-        source,
-    })
-}
-
-/// A token read from `source`: at least 16 printable characters, no spaces.
-fn checked_token(token: &str, source: &str) -> Result<String, RemoteError> {
-    let token = token.trim();
-    if token.len() < 16 || !token.bytes().all(|b| b.is_ascii_graphic()) {
-        return Err(RemoteError::Setup(format!(
-            "the token from {source} must be at least 16 printable characters without spaces \
-             (it has {})",
-            token.len()
-        )));
-    }
-    Ok(token.to_owned())
-}
-
-/// The token in `path`.
-pub fn read_token(path: &Path) -> Result<String, RemoteError> {
-    checked_token(&read(path)?, &path.display().to_string())
-}
-
-impl Credentials {
-    /// This peer's token (`RTRL_TOKEN`, else `token_file`) and the transport of `config`: TLS
-    /// with its `cert`, or plain text when `insecure`.
-    pub fn load(config: &RemoteConfig, role: Role, insecure: bool) -> Result<Self, RemoteError> {
-        let token = match std::env::var(TOKEN_VARIABLE) {
-            Ok(token) => checked_token(&token, TOKEN_VARIABLE)?,
-            Err(_) => match &config.token_file {
-                Some(path) => read_token(path)?,
-                None => {
-                    return Err(RemoteError::Setup(format!(
-                        "no token: set [remote] token_file (or --token-file) or {TOKEN_VARIABLE} \
-                         to the {} token; `rtrl serve --gen-cert DIR` writes one per role",
-                        role.user()
-                    )));
-                }
-            },
-        };
-        let transport = if insecure {
-            Transport::Insecure
-        } else {
-            let Some(cert) = &config.cert else {
-                return Err(RemoteError::Setup(
-                    "TLS needs the server's certificate: set [remote] cert (or --cert), make one \
-                     with `rtrl serve --gen-cert DIR`, or use --insecure on loopback"
-                        .into(),
-                ));
-            };
-            read(cert)?;
-            Transport::Tls {
-                certificate: cert.clone(),
-            }
-        };
-        Ok(Self {
-            role,
-            token,
-            transport,
-        })
-    }
-}
-
 /// Refuses plain text anywhere but loopback.
-pub fn check_insecure(transport: &Transport, address: &str) -> Result<(), RemoteError> {
-    if !matches!(transport, Transport::Insecure) {
-        return Ok(());
-    }
+pub fn check_loopback(address: &str) -> Result<(), RemoteError> {
     let loopback = address
         .to_socket_addrs()
         .map_err(|e| RemoteError::Setup(format!("address {address}: {e}")))?
@@ -178,15 +70,17 @@ pub async fn connect(
     config: &RemoteConfig,
     name: &str,
 ) -> Result<Connection, RemoteError> {
-    check_insecure(&credentials.transport, address)?;
+    if matches!(credentials.transport, Transport::Insecure) {
+        check_loopback(address)?;
+    }
     let (sender, events) = mpsc::unbounded_channel();
     let backoff = Backoff::new(config);
     let mut options = async_nats::ConnectOptions::with_user_and_password(
-        credentials.role.user().into(),
+        credentials.user.clone(),
         credentials.token.clone(),
     )
     .name(name)
-    .custom_inbox_prefix(credentials.role.inbox_prefix())
+    .custom_inbox_prefix(credentials.inbox_prefix())
     .connection_timeout(Duration::from_secs(5))
     .request_timeout(Some(Duration::from_secs(10)))
     .ping_interval(Duration::from_secs(5))
@@ -214,7 +108,8 @@ pub async fn connect(
             ConnectErrorKind::AuthorizationViolation | ConnectErrorKind::Authentication => {
                 RemoteError::Unauthenticated {
                     address: address.into(),
-                    role: credentials.role.user(),
+                    role: credentials.role,
+                    user: credentials.user.clone(),
                 }
             }
             ConnectErrorKind::Tls => RemoteError::Setup(format!(
@@ -274,13 +169,13 @@ pub async fn connect_retrying(
 pub async fn follow_connection(
     mut events: mpsc::UnboundedReceiver<Event>,
     address: &str,
-    role: Role,
+    credentials: &Credentials,
     reconnected: &tokio::sync::Notify,
     mut changed: impl FnMut(Reachability),
 ) -> Option<RemoteError> {
     let mut lost = false;
     while let Some(event) = events.recv().await {
-        if let Some(error) = refusal(&event, address, role) {
+        if let Some(error) = refusal(&event, address, credentials) {
             return Some(error);
         }
         match event {
@@ -302,7 +197,7 @@ pub async fn follow_connection(
 }
 
 /// What an event of the connection means: `Some(error)` for a refusal no reconnection cures.
-fn refusal(event: &Event, address: &str, role: Role) -> Option<RemoteError> {
+fn refusal(event: &Event, address: &str, credentials: &Credentials) -> Option<RemoteError> {
     let refused = match event {
         Event::ServerError(async_nats::ServerError::AuthorizationViolation) => true,
         // A reconnection refused: the client reports the kind of its connect error.
@@ -313,7 +208,8 @@ fn refusal(event: &Event, address: &str, role: Role) -> Option<RemoteError> {
     };
     refused.then(|| RemoteError::Unauthenticated {
         address: address.into(),
-        role: role.user(),
+        role: credentials.role,
+        user: credentials.user.clone(),
     })
 }
 
@@ -339,12 +235,19 @@ pub fn check_protocol(headers: Option<&HeaderMap>) -> Result<(), String> {
     }
 }
 
-/// A worker's hello: the trainer's protocol must be this one. No trainer yet is no error.
-pub async fn hello(client: &async_nats::Client, name: &str) -> Result<(), RemoteError> {
+/// A worker's hello: the trainer's protocol must be this one, and its answer signed by the
+/// key of `credentials`. The trainer's run, or `None` when no trainer answers (none yet).
+pub async fn hello(
+    client: &async_nats::Client,
+    credentials: &Credentials,
+    name: &str,
+) -> Result<Option<u64>, RemoteError> {
+    let nonce: [u8; 16] = rand::random();
     let request = HelloRequest {
         protocol: PROTOCOL,
         version: VERSION.into(),
         name: name.into(),
+        nonce: nonce.to_vec(),
     };
     let reply = match client
         .request(HELLO_SUBJECT, request.encode_to_vec().into())
@@ -353,7 +256,7 @@ pub async fn hello(client: &async_nats::Client, name: &str) -> Result<(), Remote
         Ok(reply) => reply,
         Err(error) => {
             tracing::debug!(%error, "no answer to hello (no trainer yet)");
-            return Ok(());
+            return Ok(None);
         }
     };
     let reply = HelloReply::decode(reply.payload)
@@ -363,42 +266,58 @@ pub async fn hello(client: &async_nats::Client, name: &str) -> Result<(), Remote
             ours: PROTOCOL,
             ours_version: VERSION.into(),
             theirs: reply.protocol,
-            theirs_version: reply.version,
+            theirs_version: super::truncated(&reply.version),
         });
     }
-    Ok(())
+    signing::verify_hello(&credentials.weights_key(), &nonce, &reply).map_err(|reason| {
+        RemoteError::Setup(format!(
+            "the hello answer: {reason} (is this worker's weights_key the trainer's?)"
+        ))
+    })?;
+    Ok(Some(reply.run))
 }
 
-/// The trainer's side of hello: answers every request with its protocol, until the
-/// connection closes.
-pub async fn answer_hellos(client: async_nats::Client) {
+/// The prefix of the reply subjects the server makes for requests that cross into the
+/// trainer's account: the only replies the trainer sends.
+const SERVICE_REPLY_PREFIX: &str = "_R_.";
+
+/// The trainer's side of hello: answers every worker's request with its run and protocol,
+/// signed with `key`, until the connection closes. It answers only through the reply subject
+/// the server routed (never one a client named).
+pub async fn answer_hellos(client: async_nats::Client, run: u64, key: ed25519_dalek::SigningKey) {
     use tokio_stream::StreamExt;
-    let mut requests = match client.subscribe(HELLO_SUBJECT).await {
+    let mut requests = match client.subscribe(format!("{HELLO_SUBJECT}.*")).await {
         Ok(requests) => requests,
         Err(error) => {
             tracing::warn!(%error, "cannot answer hellos");
             return;
         }
     };
-    let reply = HelloReply {
-        protocol: PROTOCOL,
-        version: VERSION.into(),
-    }
-    .encode_to_vec();
     while let Some(request) = requests.next().await {
-        if let Ok(hello) = HelloRequest::decode(request.payload)
-            && hello.protocol != PROTOCOL
-        {
+        let Some(reply) = request
+            .reply
+            .filter(|r| r.starts_with(SERVICE_REPLY_PREFIX))
+        else {
+            continue;
+        };
+        let Ok(hello) = HelloRequest::decode(request.payload) else {
+            continue;
+        };
+        if hello.protocol != PROTOCOL {
             tracing::warn!(
-                worker = hello.name,
+                worker = super::truncated(&request.subject),
                 protocol = hello.protocol,
-                version = hello.version,
+                version = super::truncated(&hello.version),
                 "a worker of another protocol said hello: it stops"
             );
         }
-        if let Some(inbox) = request.reply {
-            let _ = client.publish(inbox, reply.clone().into()).await;
-        }
+        let answer = HelloReply {
+            protocol: PROTOCOL,
+            version: VERSION.into(),
+            run,
+            signature: signing::sign_hello(&key, &hello.nonce, run, PROTOCOL),
+        };
+        let _ = client.publish(reply, answer.encode_to_vec().into()).await;
     }
 }
 
@@ -410,12 +329,15 @@ pub async fn declare_streams(
 ) -> Result<(), RemoteError> {
     let samples = stream::Config {
         name: SAMPLES_STREAM.into(),
-        subjects: vec![SAMPLES_SUBJECT.into()],
+        subjects: vec![format!("{SAMPLES_SUBJECT}.*")],
         max_bytes: config.queue_bytes as i64,
         max_message_size: config.max_message_bytes as i32,
         discard: stream::DiscardPolicy::Old,
         storage: stream::StorageType::File,
-        duplicate_window: Duration::from_secs(120),
+        // A batch sent again after a lost acknowledgement comes within the worker's backoff;
+        // the server keeps every id for the window (memory: ids × the window), and the
+        // trainer drops what comes again later (by session and sequence, an entry a worker).
+        duplicate_window: DUPLICATE_WINDOW,
         ..Default::default()
     };
     let weights = stream::Config {
@@ -440,6 +362,12 @@ pub async fn declare_streams(
     }
     Ok(())
 }
+
+/// How often the server tells the trainer's feed it is there while no sample comes.
+pub const FEED_HEARTBEAT: Duration = Duration::from_secs(2);
+
+/// How long the server remembers a batch's id to store it once.
+pub const DUPLICATE_WINDOW: Duration = Duration::from_secs(10);
 
 /// Sample batches a worker has on their way at once: it publishes them back to back and then
 /// waits for their acknowledgements, so the round trip is paid once per this many.
@@ -491,14 +419,22 @@ pub async fn store_samples(
     }
 }
 
-/// Publishes the trainer's weights on `rtrl.weights` and waits until the stream keeps them.
+/// Publishes the trainer's weights on `rtrl.weights`, signed with `key`, and waits until the
+/// stream keeps them.
 pub async fn store_weights(
     jetstream: &jetstream::Context,
     weights: &Weights,
+    key: &ed25519_dalek::SigningKey,
 ) -> Result<(), PublishError> {
+    let payload = weights.encode_to_vec();
+    let mut headers = protocol_headers();
+    headers.insert(
+        signing::SIGNATURE_HEADER,
+        signing::sign_weights(key, &payload).as_str(),
+    );
     let message = PublishMessage::build()
-        .payload(weights.encode_to_vec().into())
-        .headers(protocol_headers());
+        .payload(payload.into())
+        .headers(headers);
     jetstream
         .send_publish(WEIGHTS_SUBJECT, message)
         .await?
@@ -506,31 +442,55 @@ pub async fn store_weights(
     Ok(())
 }
 
-/// The trainer's durable consumer of the samples, reading on after `after` when that is set
-/// (a resumed run, or a consumer made again after an error) and from where the consumer stood
-/// otherwise.
+/// Where the trainer's reading of the samples' stream stands.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FeedPosition {
+    /// The stream sequence the memory holds up to (0: from the start).
+    pub after: u64,
+    /// When the stream it read was made (ns since 1970), once it has read one.
+    pub stream_made: Option<i128>,
+}
+
+/// The trainer's durable consumer of the samples, reading on after `feed.after` when that is
+/// set (a resumed run, or a consumer made again after an error) and from where the consumer
+/// stood otherwise. A stream made anew since (deleted and declared again, or a server that
+/// lost its store) is read from its start: its sequence began again below `feed.after`.
 pub async fn sample_consumer(
     jetstream: &jetstream::Context,
     config: &RemoteConfig,
-    after: u64,
+    feed: &mut FeedPosition,
 ) -> Result<jetstream::consumer::PullConsumer, String> {
     declare_streams(jetstream, config)
         .await
         .map_err(|e| e.to_string())?;
-    let stream = jetstream
+    let mut stream = jetstream
         .get_stream(SAMPLES_STREAM)
         .await
         .map_err(|e| e.to_string())?;
+    let info = stream.info().await.map_err(|e| error_chain(&e))?;
+    let made = info.created.unix_timestamp_nanos();
+    let made_anew = feed.stream_made.is_some_and(|before| before != made)
+        || info.state.last_sequence < feed.after;
+    if made_anew && feed.after > 0 {
+        tracing::warn!(
+            read_up_to = feed.after,
+            "the samples' stream was made anew (deleted, or the server lost its store): \
+             reading the new one from its start"
+        );
+        feed.after = 0;
+        let _ = stream.delete_consumer(TRAINER_CONSUMER).await;
+    }
+    feed.stream_made = Some(made);
     let mut consumer_config = consumer::pull::Config {
         durable_name: Some(TRAINER_CONSUMER.into()),
         ack_policy: consumer::AckPolicy::All,
         ack_wait: Duration::from_secs(60),
         ..Default::default()
     };
-    let made = if after > 0 {
+    let made = if feed.after > 0 {
         let _ = stream.delete_consumer(TRAINER_CONSUMER).await;
         consumer_config.deliver_policy = consumer::DeliverPolicy::ByStartSequence {
-            start_sequence: after + 1,
+            start_sequence: feed.after + 1,
         };
         stream.create_consumer(consumer_config).await
     } else {
@@ -539,107 +499,6 @@ pub async fn sample_consumer(
             .await
     };
     made.map_err(|e| error_chain(&e))
-}
-
-/// The two tokens `rtrl serve` admits, one per role.
-#[derive(Clone, Debug)]
-pub struct Tokens {
-    pub worker: String,
-    pub trainer: String,
-}
-
-/// Where `rtrl serve` listens and what it presents.
-#[derive(Clone, Debug)]
-pub struct ServerSetup {
-    pub listen: String,
-    /// The certificate and key files (PEM); `None`: plain text on loopback.
-    pub tls: Option<(PathBuf, PathBuf)>,
-    pub tokens: Tokens,
-    /// JetStream's folder.
-    pub store: PathBuf,
-}
-
-/// A string as the NATS config format reads it.
-fn quoted(text: &str) -> String {
-    serde_json::to_string(text).expect("a string serialises")
-}
-
-fn list(items: &[&str]) -> String {
-    let items: Vec<String> = items.iter().map(|item| quoted(item)).collect();
-    format!("[{}]", items.join(", "))
-}
-
-/// The `nats-server` config of `setup` with `config`'s limits: the roles' permissions, every
-/// client's payload, pending bytes, write deadline and authentication time bounded, and
-/// JetStream's disk bounded to the streams' needs.
-pub fn server_config(setup: &ServerSetup, config: &RemoteConfig) -> Result<String, RemoteError> {
-    let (host, port) = setup.listen.rsplit_once(':').ok_or_else(|| {
-        RemoteError::Setup(format!("listen = {:?}: give host:port", setup.listen))
-    })?;
-    let host = host.trim_start_matches('[').trim_end_matches(']');
-    let port: u16 = port
-        .parse()
-        .map_err(|_| RemoteError::Setup(format!("listen = {:?}: bad port", setup.listen)))?;
-    if setup.tls.is_none() {
-        check_insecure(&Transport::Insecure, &setup.listen)?;
-    }
-    let worker_inbox = format!("{}.>", Role::Worker.inbox_prefix());
-    let trainer_inbox = format!("{}.>", Role::Trainer.inbox_prefix());
-    let direct_get = format!("$JS.API.DIRECT.GET.{WEIGHTS_STREAM}");
-    let direct_get_subject = format!("{direct_get}.>");
-    let acks = format!("$JS.ACK.{SAMPLES_STREAM}.>");
-    let worker = format!(
-        "{{ user: \"worker\", password: {}, permissions: {{ publish: {{ allow: {} }}, \
-         subscribe: {{ allow: {} }} }} }}",
-        quoted(&setup.tokens.worker),
-        list(&[
-            SAMPLES_SUBJECT,
-            HELLO_SUBJECT,
-            &direct_get,
-            &direct_get_subject
-        ]),
-        list(&[WEIGHTS_SUBJECT, &worker_inbox]),
-    );
-    let trainer = format!(
-        "{{ user: \"trainer\", password: {}, permissions: {{ publish: {{ allow: {} }}, \
-         subscribe: {{ allow: {} }} }} }}",
-        quoted(&setup.tokens.trainer),
-        list(&[WEIGHTS_SUBJECT, "$JS.API.>", &acks, &worker_inbox]),
-        list(&[HELLO_SUBJECT, &trainer_inbox]),
-    );
-    let tls = match &setup.tls {
-        Some((cert, key)) => format!(
-            "tls {{\n  cert_file: {}\n  key_file: {}\n  timeout: {}\n}}\n",
-            quoted(&cert.display().to_string()),
-            quoted(&key.display().to_string()),
-            config.auth_timeout
-        ),
-        None => String::new(),
-    };
-    // The samples' bound, the newest weights (one message, kept twice while replaced) and room
-    // for JetStream's own files.
-    let disk = config.queue_bytes + 2 * config.max_message_bytes + (16 << 20);
-    Ok(format!(
-        "# Written by rtrl serve from [remote]; rewritten at every start.\n\
-         host: {host}\nport: {port}\n\
-         max_payload: {payload}\n\
-         max_pending: {pending}\n\
-         max_connections: {connections}\n\
-         max_control_line: 4096\n\
-         write_deadline: \"{deadline}s\"\n\
-         ping_interval: \"10s\"\n\
-         ping_max: 3\n\
-         authorization {{\n  timeout: {auth}\n  users: [\n    {worker}\n    {trainer}\n  ]\n}}\n\
-         {tls}\
-         jetstream {{\n  store_dir: {store}\n  max_memory_store: 0\n  max_file_store: {disk}\n}}\n",
-        host = quoted(host),
-        payload = config.max_message_bytes,
-        pending = 2 * config.max_message_bytes,
-        connections = config.max_connections,
-        deadline = config.write_deadline,
-        auth = config.auth_timeout,
-        store = quoted(&setup.store.display().to_string()),
-    ))
 }
 
 /// An error and its sources on one line.
@@ -694,52 +553,6 @@ impl Backoff {
     }
 }
 
-/// 32 random hex digits from the system's generator: a token.
-pub fn new_token() -> String {
-    use rand::RngExt;
-    let mut rng = rand::rng();
-    (0..32)
-        .map(|_| char::from(b"0123456789abcdef"[rng.random_range(0..16)]))
-        .collect()
-}
-
-/// What `rtrl serve --gen-cert` writes: a self-signed certificate for a private set-up, valid
-/// for `hosts` (names or addresses) besides `localhost` and `127.0.0.1`, its key, and a token
-/// per role.
-pub struct GeneratedCredentials {
-    pub certificate: String,
-    pub key: String,
-    pub tokens: Tokens,
-}
-
-pub fn generate_credentials(hosts: &[String]) -> Result<GeneratedCredentials, RemoteError> {
-    let mut names = vec!["localhost".to_string(), "127.0.0.1".to_string()];
-    names.extend(
-        hosts
-            .iter()
-            .filter(|h| !names.contains(h))
-            .cloned()
-            .collect::<Vec<_>>(),
-    );
-    for name in &names {
-        if name.parse::<IpAddr>().is_err() && name.contains(':') {
-            return Err(RemoteError::Setup(format!(
-                "--host {name}: give a host name or an address, without a port"
-            )));
-        }
-    }
-    let certified = rcgen::generate_simple_self_signed(names)
-        .map_err(|e| RemoteError::Setup(format!("generating the certificate: {e}")))?;
-    Ok(GeneratedCredentials {
-        certificate: certified.cert.pem(),
-        key: certified.signing_key.serialize_pem(),
-        tokens: Tokens {
-            worker: new_token(),
-            trainer: new_token(),
-        },
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -754,61 +567,9 @@ mod tests {
 
     #[test]
     fn plain_text_is_refused_off_loopback() {
-        assert!(check_insecure(&Transport::Insecure, "127.0.0.1:4222").is_ok());
-        assert!(check_insecure(&Transport::Insecure, "localhost:4222").is_ok());
-        let error = check_insecure(&Transport::Insecure, "10.1.2.3:4222").unwrap_err();
+        assert!(check_loopback("127.0.0.1:4222").is_ok());
+        assert!(check_loopback("localhost:4222").is_ok());
+        let error = check_loopback("10.1.2.3:4222").unwrap_err();
         assert!(error.to_string().contains("loopback only"), "{error}");
-    }
-
-    #[test]
-    fn generated_credentials_name_their_hosts_and_give_each_role_a_long_token() {
-        let generated = generate_credentials(&["gpu-server".into()]).unwrap();
-        assert!(
-            generated
-                .certificate
-                .starts_with("-----BEGIN CERTIFICATE-----")
-        );
-        assert!(generated.key.contains("PRIVATE KEY"));
-        assert_eq!(generated.tokens.worker.len(), 32);
-        assert_ne!(generated.tokens.worker, generated.tokens.trainer);
-        assert!(generate_credentials(&["host:7700".into()]).is_err());
-    }
-
-    #[test]
-    fn the_server_config_bounds_every_client_and_lets_workers_only_publish_samples() {
-        let setup = ServerSetup {
-            listen: "127.0.0.1:4222".into(),
-            tls: None,
-            tokens: Tokens {
-                worker: "w".repeat(32),
-                trainer: "t".repeat(32),
-            },
-            store: "/tmp/store".into(),
-        };
-        let config = RemoteConfig::default();
-        let text = server_config(&setup, &config).unwrap();
-        for line in [
-            "max_payload: 67108864",
-            "max_connections: 1024",
-            "write_deadline: \"10s\"",
-            "timeout: 2",
-        ] {
-            assert!(text.contains(line), "{line} missing in\n{text}");
-        }
-        let worker = text
-            .lines()
-            .find(|l| l.contains("user: \"worker\""))
-            .unwrap();
-        assert!(worker.contains("\"rtrl.samples\""), "{worker}");
-        assert!(!worker.contains("$JS.API.>"), "{worker}");
-        assert!(
-            !worker.contains("publish: { allow: [\"rtrl.weights\""),
-            "{worker}"
-        );
-        let off_loopback = ServerSetup {
-            listen: "0.0.0.0:4222".into(),
-            ..setup
-        };
-        assert!(server_config(&off_loopback, &config).is_err());
     }
 }

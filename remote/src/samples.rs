@@ -86,6 +86,8 @@ impl Run {
 /// Builds a worker's batches step by step.
 pub struct SampleEncoder {
     worker: String,
+    /// This encoder's random id, sent with each batch.
+    session: u64,
     images: Option<ImageShape>,
     sequence: u64,
     segments: Vec<proto::Segment>,
@@ -104,6 +106,7 @@ impl SampleEncoder {
     pub fn new(worker: &str, images: Option<ImageShape>, verify: bool) -> Self {
         Self {
             worker: worker.into(),
+            session: rand::random(),
             images,
             sequence: 0,
             segments: Vec::new(),
@@ -203,6 +206,7 @@ impl SampleEncoder {
                 .collect(),
             episodes: std::mem::take(&mut self.episodes),
             dropped_steps,
+            session: self.session,
         };
         self.steps = 0;
         if let (Some(originals), Some(decoder)) = (&mut self.originals, decoder) {

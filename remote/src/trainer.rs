@@ -12,16 +12,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use async_nats::jetstream;
-use prost::Message;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio::sync::{Notify, mpsc, watch};
 use tokio_stream::StreamExt;
 
+use super::credentials::{Credentials, Key};
 use super::link::{InProcessTrainer, TrainerLink};
-use super::nats::{self, Backoff, Connection, Credentials, Reachability, Role};
+use super::nats::{self, Backoff, Connection, FeedPosition, Reachability};
 use super::proto::{EpisodeSummary, SampleBatch, Weights};
 use super::samples::SampleDecoder;
+use super::wire;
 use super::{RemoteConfig, RemoteError, weights};
 use learn::run_folder::POLICY_FILE;
 use learn::{EpisodeReport, Evaluation, Learning, LoopFigures, Score, TrainEvent, UpdateReports};
@@ -65,6 +66,9 @@ pub struct RemoteTrainer {
     /// run's policy.
     published: HashMap<u64, u64>,
     digest_key: RandomState,
+    /// Each worker's (session, sequence) of the last batch learnt from: a batch that comes
+    /// again is dropped. One entry a worker user.
+    last_batch: HashMap<String, (u64, u64)>,
 }
 
 enum Status {
@@ -73,9 +77,12 @@ enum Status {
     Fatal(RemoteError),
 }
 
-/// A sample batch as it came: its place in the feed, and the batch or why it is unreadable.
+/// A sample batch as it came: its place in the feed, who sent it (the worker's user, from the
+/// subject the server delivered it on; the in-process worker's own name), and the batch or why
+/// it is unreadable.
 struct Arrival {
     sequence: u64,
+    worker: String,
     batch: Result<SampleBatch, String>,
 }
 
@@ -97,6 +104,7 @@ impl RemoteTrainer {
             learning,
             published: HashMap::new(),
             digest_key: RandomState::new(),
+            last_batch: HashMap::new(),
         }
     }
 
@@ -139,8 +147,9 @@ impl RemoteTrainer {
                 let feed = Feed {
                     settings: self.settings.clone(),
                     server,
-                    credentials,
+                    credentials: *credentials,
                     after: self.learning.counters().feed_position,
+                    run: self.run,
                 };
                 runtime.spawn(nats_network(feed, arrived, published, status));
                 newest
@@ -211,22 +220,33 @@ impl RemoteTrainer {
         on_event: &mut impl FnMut(TrainerEvent<'_>),
     ) -> Result<(), RemoteError> {
         self.learning.counters_mut().feed_position = arrival.sequence;
+        let worker = arrival.worker.as_str();
         let batch = match arrival.batch {
             Ok(batch) => batch,
             Err(reason) => {
-                on_event(TrainerEvent::Rejected {
-                    worker: "?",
-                    reason,
-                });
+                on_event(TrainerEvent::Rejected { worker, reason });
                 return Ok(());
             }
         };
         let batch = &batch;
+        let seen = (batch.session, batch.sequence);
+        if let Some(&(session, sequence)) = self.last_batch.get(worker)
+            && session == seen.0
+            && seen.1 <= sequence
+        {
+            tracing::debug!(
+                worker,
+                sequence = seen.1,
+                "a batch that came again: dropped"
+            );
+            return Ok(());
+        }
+        self.last_batch.insert(worker.to_owned(), seen);
         let runs = match self.decoder.decode(batch) {
             Ok(runs) => runs,
             Err(error) => {
                 on_event(TrainerEvent::Rejected {
-                    worker: &batch.worker,
+                    worker,
                     reason: error.to_string(),
                 });
                 return Ok(());
@@ -238,7 +258,7 @@ impl RemoteTrainer {
             .find_map(|step| self.learning.check_delays(step.delays).err());
         if let Some(error) = refused {
             on_event(TrainerEvent::Rejected {
-                worker: &batch.worker,
+                worker,
                 reason: error.to_string(),
             });
             return Ok(());
@@ -269,7 +289,7 @@ impl RemoteTrainer {
                 lap_time: episode.lap_time,
                 evaluation: episode.evaluation,
                 wall_seconds: counters.wall_seconds,
-                worker: Some(batch.worker.clone()),
+                worker: Some(worker.to_owned()),
                 live_loop: episode.live_loop.map(LoopFigures::from),
             };
             if !episode.evaluation {
@@ -292,7 +312,7 @@ impl RemoteTrainer {
                 }
                 Ok(None) => {}
                 Err(reason) => on_event(TrainerEvent::Rejected {
-                    worker: &batch.worker,
+                    worker,
                     reason: format!("its evaluated actor: {reason}"),
                 }),
             }
@@ -379,6 +399,8 @@ struct Feed {
     credentials: Credentials,
     /// The feed's position the memory holds up to (0: a new run).
     after: u64,
+    /// The trainer's run, which its hello answers give.
+    run: u64,
 }
 
 /// The trainer's network over NATS: connects (retrying while the server is away), answers
@@ -414,9 +436,14 @@ async fn nats_network(
             return;
         }
     };
+    let Key::Signing(key) = feed.credentials.key.clone() else {
+        let reason = "the trainer's credentials hold no signing key".to_string();
+        let _ = status.send(Status::Fatal(RemoteError::Setup(reason)));
+        return;
+    };
     let jetstream = jetstream::new(client.clone());
     let reconnected = Arc::new(Notify::new());
-    tokio::spawn(nats::answer_hellos(client));
+    tokio::spawn(nats::answer_hellos(client, feed.run, key.clone()));
     tokio::spawn(consume(
         jetstream.clone(),
         config.clone(),
@@ -425,31 +452,53 @@ async fn nats_network(
     ));
     tokio::spawn(publish(
         jetstream,
+        key,
         config.clone(),
         published,
         reconnected.clone(),
         status.clone(),
     ));
-    let refused =
-        nats::follow_connection(events, &feed.server, Role::Trainer, &reconnected, changed).await;
+    let refused = nats::follow_connection(
+        events,
+        &feed.server,
+        &feed.credentials,
+        &reconnected,
+        changed,
+    )
+    .await;
     if let Some(error) = refused {
         let _ = status.send(Status::Fatal(error));
     }
 }
 
 /// Streams the samples into `arrived` in the stream's order, acknowledging each once it is
-/// handed over; counts the batches the stream discarded before the trainer read them.
+/// handed over; counts the batches the stream discarded before the trainer read them. A stream
+/// or consumer that went away (deleted, purged, a server restarted) is declared again and read
+/// on, with one warning for each gap.
 async fn consume(
     jetstream: jetstream::Context,
     config: RemoteConfig,
-    mut after: u64,
+    after: u64,
     arrived: mpsc::Sender<Arrival>,
 ) {
     let mut backoff = Backoff::new(&config);
+    let mut feed = FeedPosition {
+        after,
+        stream_made: None,
+    };
     let mut discarded = 0;
+    let workers_subject = format!("{}.", nats::SAMPLES_SUBJECT);
     loop {
-        let messages = match nats::sample_consumer(&jetstream, &config, after).await {
-            Ok(consumer) => consumer.messages().await.map_err(|e| e.to_string()),
+        let messages = match nats::sample_consumer(&jetstream, &config, &mut feed).await {
+            // The server's idle heartbeats, every FEED_HEARTBEAT: two missed, and the feed is
+            // made again (a deleted stream or consumer is noticed within seconds).
+            Ok(consumer) => consumer
+                .stream()
+                .heartbeat(nats::FEED_HEARTBEAT)
+                .expires(5 * nats::FEED_HEARTBEAT)
+                .messages()
+                .await
+                .map_err(|e| e.to_string()),
             Err(reason) => Err(reason),
         };
         let mut messages = match messages {
@@ -472,25 +521,36 @@ async fn consume(
             let Ok(sequence) = message.info().map(|info| info.stream_sequence) else {
                 continue;
             };
-            if sequence <= after {
+            if sequence <= feed.after {
                 continue;
             }
-            if after > 0 && sequence > after + 1 {
-                discarded += sequence - after - 1;
+            let gap = sequence - feed.after - 1;
+            if feed.after > 0 && gap > 0 {
+                discarded += gap;
                 tracing::warn!(
-                    batches = sequence - after - 1,
+                    batches = gap,
                     total = discarded,
-                    "the server discarded sample batches before the trainer read them \
-                     ([remote] queue_bytes): the trainer is behind"
+                    "sample batches went before the trainer read them (the server discarded \
+                     them at [remote] queue_bytes: the trainer is behind; or the stream was \
+                     purged)"
                 );
             }
-            let batch = nats::check_protocol(message.headers.as_ref()).and_then(|()| {
-                SampleBatch::decode(message.payload.clone()).map_err(|e| e.to_string())
-            });
-            if arrived.send(Arrival { sequence, batch }).await.is_err() {
+            let worker = message
+                .subject
+                .strip_prefix(workers_subject.as_str())
+                .unwrap_or("?")
+                .to_owned();
+            let batch = nats::check_protocol(message.headers.as_ref())
+                .and_then(|()| wire::decode_batch(&message.payload));
+            let arrival = Arrival {
+                sequence,
+                worker,
+                batch,
+            };
+            if arrived.send(arrival).await.is_err() {
                 return;
             }
-            after = sequence;
+            feed.after = sequence;
             if let Err(error) = message.ack().await {
                 tracing::debug!(%error, "acknowledging a batch");
             }
@@ -504,6 +564,7 @@ async fn consume(
 /// than the server takes stop the run.
 async fn publish(
     jetstream: jetstream::Context,
+    key: ed25519_dalek::SigningKey,
     config: RemoteConfig,
     mut newest: watch::Receiver<Option<Arc<Weights>>>,
     reconnected: Arc<Notify>,
@@ -516,7 +577,7 @@ async fn publish(
         if let Some(weights) = current
             && sent != Some((weights.run, weights.version))
         {
-            match nats::store_weights(&jetstream, &weights).await {
+            match nats::store_weights(&jetstream, &weights, &key).await {
                 Ok(_) => {
                     sent = Some((weights.run, weights.version));
                     backoff.succeeded();
@@ -554,6 +615,7 @@ async fn in_process_feed(mut samples: mpsc::Receiver<SampleBatch>, arrived: mpsc
         sequence += 1;
         let arrival = Arrival {
             sequence,
+            worker: batch.worker.clone(),
             batch: Ok(batch),
         };
         if arrived.send(arrival).await.is_err() {
@@ -631,6 +693,7 @@ mod tests {
             });
             let arrival = Arrival {
                 sequence,
+                worker: "w".into(),
                 batch: Ok(encoder.take_batch(0, None).unwrap().unwrap()),
             };
             let mut refused = |event: TrainerEvent<'_>| {
@@ -645,6 +708,53 @@ mod tests {
         arrive(&mut trainer, 2, true);
         arrive(&mut trainer, 3, true);
         assert_eq!(trainer.learning.counters().first_lap, Some(0));
+    }
+
+    #[test]
+    fn a_batch_that_comes_again_is_learnt_from_once_and_a_new_worker_process_is_new() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut trainer = trainer(dir.path());
+        let (space, action_dim) = space();
+        let mut reports = UpdateReports::new(trainer.learning.counters(), 1000);
+        let observation = env::Observation {
+            floats: vec![0.0; space.float_len()],
+            images: None,
+        };
+        let batch = |encoder: &mut SampleEncoder| {
+            encoder.start(&observation).unwrap();
+            let step = OwnedStep {
+                action: vec![0.0; action_dim],
+                reward: 1.0,
+                terminal: false,
+                end: false,
+                delays: None,
+                next: observation.clone(),
+            };
+            encoder.push(&step).unwrap();
+            encoder.take_batch(0, None).unwrap().unwrap()
+        };
+        let mut first_process = SampleEncoder::new("w", None, false);
+        let sent = batch(&mut first_process);
+        let mut steps_after = |trainer: &mut RemoteTrainer, sequence, sent: &SampleBatch| {
+            let arrival = Arrival {
+                sequence,
+                worker: "w".into(),
+                batch: Ok(sent.clone()),
+            };
+            trainer.learn(arrival, &mut reports, &mut |_| {}).unwrap();
+            trainer.learning.counters().env_steps
+        };
+        assert_eq!(steps_after(&mut trainer, 1, &sent), 1);
+        assert_eq!(
+            steps_after(&mut trainer, 2, &sent),
+            1,
+            "sent again: dropped"
+        );
+        let next = batch(&mut first_process);
+        assert_eq!(steps_after(&mut trainer, 3, &next), 2);
+        // A restarted worker numbers its batches from 1 again, in a new session.
+        let restarted = batch(&mut SampleEncoder::new("w", None, false));
+        assert_eq!(steps_after(&mut trainer, 4, &restarted), 3);
     }
 
     #[test]

@@ -17,11 +17,13 @@ use rand_chacha::ChaCha8Rng;
 use tokio::sync::{Notify, watch};
 use tokio_stream::StreamExt;
 
+use super::credentials::Credentials;
 use super::link::{InProcessWorker, WorkerLink};
-use super::nats::{self, Backoff, Connection, Credentials, Reachability, Role};
+use super::nats::{self, Backoff, Connection, Reachability};
 use super::proto::{EpisodeSummary, SampleBatch, Weights};
 use super::samples::{OwnedStep, SampleDecoder, SampleEncoder};
-use super::{RemoteConfig, RemoteError, Swap, weights};
+use super::server;
+use super::{RemoteConfig, RemoteError, Swap, signing, weights};
 use env::{Env, ObservationSpace};
 use policy::{CorrelatedNoise, InputShape, Policy};
 
@@ -186,6 +188,7 @@ pub fn run<E: Env>(
         action_dim,
         events,
         have: (0, 0),
+        skipped: RateLimitedWarning::new(),
     };
     match link {
         WorkerLink::Nats {
@@ -194,7 +197,7 @@ pub fn run<E: Env>(
         } => runtime.spawn(nats_network(
             settings.clone(),
             server,
-            credentials,
+            *credentials,
             outbox.clone(),
             accept,
         )),
@@ -391,15 +394,73 @@ struct Accept {
     events: mpsc::Sender<NetEvent>,
     /// The (run, version) in hand.
     have: (u64, u64),
+    /// Weights skipped, warned of at most once every [`SKIPPED_WARNING_EVERY`].
+    skipped: RateLimitedWarning,
+}
+
+/// What became of a weights message.
+#[derive(Debug, PartialEq)]
+enum Verdict {
+    /// Handed to the env loop, or not newer than those in hand.
+    Taken,
+    /// Verified, but of another run than the trainer's last hello said.
+    OtherRun(u64),
+    /// Not applied: the worker drives on with the weights it has.
+    Skipped(String),
+    /// The env loop is gone, or the weights are the trainer's but do not fit this env.
+    Stop,
+}
+
+const SKIPPED_WARNING_EVERY: Duration = Duration::from_secs(10);
+
+/// A warning logged at most once a period, with the count of those it held back.
+struct RateLimitedWarning {
+    last: Option<Instant>,
+    held_back: u64,
+}
+
+impl RateLimitedWarning {
+    fn new() -> Self {
+        Self {
+            last: None,
+            held_back: 0,
+        }
+    }
+
+    fn warn(&mut self, reason: &str) {
+        if self
+            .last
+            .is_some_and(|last| last.elapsed() < SKIPPED_WARNING_EVERY)
+        {
+            self.held_back += 1;
+            return;
+        }
+        tracing::warn!(
+            reason,
+            skipped_since_last_warning = self.held_back,
+            "weights skipped: driving on with the weights in hand"
+        );
+        self.last = Some(Instant::now());
+        self.held_back = 0;
+    }
 }
 
 impl Accept {
-    /// Hands `weights` to the env loop unless they are not newer; false once the loop is gone
-    /// or the weights cannot be used (the loop then stops on the error).
-    fn weights(&mut self, weights: Arc<Weights>) -> bool {
+    /// Hands `weights` to the env loop unless they are not newer. Weights of another shape
+    /// than this env's stop the worker (they are the trainer's: its config differs from this
+    /// worker's); weights with a non-finite value are skipped.
+    fn weights(&mut self, weights: Arc<Weights>) -> Verdict {
         let (run, version) = (weights.run, weights.version);
         if run == self.have.0 && version <= self.have.1 {
-            return true;
+            return Verdict::Taken;
+        }
+        let non_finite = weights
+            .tensors
+            .iter()
+            .flat_map(|t| t.data.chunks_exact(4))
+            .any(|b| !f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite());
+        if non_finite {
+            return Verdict::Skipped(format!("version {version} has a non-finite value"));
         }
         let event = match weights::policy(&weights, &self.space, self.action_dim) {
             Ok(policy) => {
@@ -409,26 +470,38 @@ impl Accept {
                     weights,
                 })
             }
-            Err(error) => {
+            Err(error @ RemoteError::Shape(_)) => {
                 let _ = self.events.send(NetEvent::Fatal(error));
-                return false;
+                return Verdict::Stop;
             }
+            Err(error) => return Verdict::Skipped(error.to_string()),
         };
-        self.events.send(event).is_ok()
+        if self.events.send(event).is_ok() {
+            Verdict::Taken
+        } else {
+            Verdict::Stop
+        }
     }
 
-    /// A weights message off the wire.
-    fn message(&mut self, headers: Option<&async_nats::HeaderMap>, payload: &[u8]) -> bool {
-        let weights = nats::check_protocol(headers)
+    /// A weights message off the wire: applied only if `key` signed it, it speaks this
+    /// protocol, decodes, and is of `run` (the trainer's run its last hello answer gave;
+    /// `None`: no trainer has answered, any signed run is taken).
+    fn message(
+        &mut self,
+        key: &ed25519_dalek::VerifyingKey,
+        run: Option<u64>,
+        headers: Option<&async_nats::HeaderMap>,
+        payload: &[u8],
+    ) -> Verdict {
+        let weights = signing::verify_weights(key, headers, payload)
+            .and_then(|()| nats::check_protocol(headers))
             .and_then(|()| Weights::decode(payload).map_err(|e| e.to_string()));
         match weights {
-            Ok(weights) => self.weights(Arc::new(weights)),
-            Err(reason) => {
-                let _ = self
-                    .events
-                    .send(NetEvent::Fatal(RemoteError::Weights(reason)));
-                false
+            Ok(weights) if run.is_some_and(|run| run != weights.run) => {
+                Verdict::OtherRun(weights.run)
             }
+            Ok(weights) => self.weights(Arc::new(weights)),
+            Err(reason) => Verdict::Skipped(reason),
         }
     }
 
@@ -467,15 +540,23 @@ async fn nats_network(
         Ok(connection) => connection,
         Err(error) => return accept.send(NetEvent::Fatal(error)),
     };
-    if let Err(error) = nats::hello(&client, &settings.name).await {
-        return accept.send(NetEvent::Fatal(error));
-    }
+    let run = match nats::hello(&client, &credentials, &settings.name).await {
+        Ok(run) => run,
+        Err(error) => return accept.send(NetEvent::Fatal(error)),
+    };
     let fatal = accept.events.clone();
     let reconnected = Arc::new(Notify::new());
-    tokio::spawn(upload(client.clone(), settings, outbox));
-    tokio::spawn(follow_weights(client, reconnected.clone(), accept));
+    tokio::spawn(upload(client.clone(), settings.clone(), outbox));
+    let trainer = Trainer {
+        client: client.clone(),
+        credentials: credentials.clone(),
+        name: settings.name.clone(),
+        run,
+        asked: Instant::now(),
+    };
+    tokio::spawn(follow_weights(client, trainer, reconnected.clone(), accept));
     let refused =
-        nats::follow_connection(events, &server, Role::Worker, &reconnected, changed).await;
+        nats::follow_connection(events, &server, &credentials, &reconnected, changed).await;
     if let Some(error) = refused {
         let _ = fatal.send(NetEvent::Fatal(error));
     }
@@ -522,9 +603,77 @@ async fn upload(client: async_nats::Client, settings: WorkerSettings, outbox: Ar
     }
 }
 
+/// What the worker knows of the trainer: its run, from its last signed hello answer.
+struct Trainer {
+    client: async_nats::Client,
+    credentials: Credentials,
+    name: String,
+    run: Option<u64>,
+    /// When it last said hello.
+    asked: Instant,
+}
+
+/// Hellos a worker says at most, to learn of a new run.
+const HELLO_EVERY: Duration = Duration::from_secs(2);
+
+impl Trainer {
+    /// Asks the trainer its run again (a restarted trainer's weights are of a new run), at most
+    /// once every [`HELLO_EVERY`]. An error is the hello's: another protocol stops the worker.
+    async fn ask_run(&mut self) -> Result<(), RemoteError> {
+        if self.asked.elapsed() < HELLO_EVERY {
+            return Ok(());
+        }
+        self.asked = Instant::now();
+        if let Some(run) = nats::hello(&self.client, &self.credentials, &self.name).await? {
+            self.run = Some(run);
+        }
+        Ok(())
+    }
+
+    /// `message` applied, asked about again once if it is of another run than the last hello
+    /// answer's; false once the worker stops.
+    async fn judge(
+        &mut self,
+        accept: &mut Accept,
+        headers: Option<&async_nats::HeaderMap>,
+        payload: &[u8],
+    ) -> bool {
+        let key = self.credentials.weights_key();
+        let mut verdict = accept.message(&key, self.run, headers, payload);
+        if let Verdict::OtherRun(_) = verdict {
+            if let Err(error) = self.ask_run().await {
+                accept.send(NetEvent::Fatal(error));
+                return false;
+            }
+            verdict = accept.message(&key, self.run, headers, payload);
+        }
+        match verdict {
+            Verdict::Taken => true,
+            Verdict::OtherRun(run) => {
+                accept.skipped.warn(&format!(
+                    "weights of run {run:x}, and the trainer's run is {:x}: replayed from \
+                     another run",
+                    self.run.unwrap_or_default()
+                ));
+                true
+            }
+            Verdict::Skipped(reason) => {
+                accept.skipped.warn(&reason);
+                true
+            }
+            Verdict::Stop => false,
+        }
+    }
+}
+
 /// Follows `rtrl.weights`: the newest weights at once (and again after each reconnection),
-/// then every new version as it is published.
-async fn follow_weights(client: async_nats::Client, reconnected: Arc<Notify>, mut accept: Accept) {
+/// then every new version as it is published; each applied only if the trainer signed it.
+async fn follow_weights(
+    client: async_nats::Client,
+    mut trainer: Trainer,
+    reconnected: Arc<Notify>,
+    mut accept: Accept,
+) {
     let mut published = match client.subscribe(nats::WEIGHTS_SUBJECT).await {
         Ok(subscription) => subscription,
         Err(error) => {
@@ -532,16 +681,15 @@ async fn follow_weights(client: async_nats::Client, reconnected: Arc<Notify>, mu
             return accept.send(NetEvent::Fatal(RemoteError::Setup(reason)));
         }
     };
-    let stream = jetstream::new(client)
-        .get_stream_no_info(nats::WEIGHTS_STREAM)
-        .await;
+    let newest_subject = server::newest_weights_subject();
     loop {
-        // The newest the stream keeps: none yet is no error (no trainer has published).
-        if let Ok(stream) = &stream
-            && let Ok(newest) = stream
-                .direct_get_last_for_subject(nats::WEIGHTS_SUBJECT)
+        // The newest the stream keeps (a direct get through this worker's account's import):
+        // none yet is no error (no trainer has published).
+        if let Ok(newest) = client.request(newest_subject.clone(), "".into()).await
+            && newest.status.is_none()
+            && !trainer
+                .judge(&mut accept, newest.headers.as_ref(), &newest.payload)
                 .await
-            && !accept.message(Some(&newest.headers), &newest.payload)
         {
             return;
         }
@@ -549,7 +697,10 @@ async fn follow_weights(client: async_nats::Client, reconnected: Arc<Notify>, mu
             tokio::select! {
                 message = published.next() => match message {
                     Some(message) => {
-                        if !accept.message(message.headers.as_ref(), &message.payload) {
+                        let applied = trainer
+                            .judge(&mut accept, message.headers.as_ref(), &message.payload)
+                            .await;
+                        if !applied {
                             return;
                         }
                     }
@@ -579,7 +730,7 @@ async fn in_process_watch(mut weights: watch::Receiver<Option<Arc<Weights>>>, mu
     loop {
         let newest = weights.borrow_and_update().clone();
         if let Some(newest) = newest
-            && !accept.weights(newest)
+            && accept.weights(newest) == Verdict::Stop
         {
             return;
         }

@@ -5,6 +5,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use env::{ActionSpace, Env, EnvError, Info, Observation, ObservationSpace, Pendulum, Step};
+use remote::credentials::Key;
+use remote::signing::SigningKey;
 use remote::{
     Credentials, RemoteConfig, Role, Transport, WorkerLink, WorkerSettings, new_token, worker,
 };
@@ -52,11 +54,13 @@ fn a_stopped_worker_lets_go_of_the_controls_before_it_drains_its_buffer() {
     drop(unused);
     let link = WorkerLink::Nats {
         server,
-        credentials: Credentials {
+        credentials: Box::new(Credentials {
             role: Role::Worker,
+            user: "stopped".into(),
             token: new_token(),
+            key: Key::Weights(SigningKey::from_bytes(&[1; 32]).verifying_key()),
             transport: Transport::Insecure,
-        },
+        }),
     };
     let settings = WorkerSettings {
         name: "stopped".into(),
