@@ -13,8 +13,8 @@ pub struct KeysArgs {
     /// The action to hold: GAS,BRAKE,STEER, each in [-1, 1] (steer right-positive).
     #[arg(long, default_value = "1,0,0", value_parser = parse_action, allow_hyphen_values = true)]
     action: Action,
-    /// How long to hold it.
-    #[arg(long, default_value_t = 2.0)]
+    /// How long to hold it: a number of seconds in [0, 3600].
+    #[arg(long, default_value_t = 2.0, value_parser = parse_seconds)]
     seconds: f64,
     /// Arrow keys or WASD.
     #[arg(long, default_value = "arrows", value_parser = parse_layout)]
@@ -34,6 +34,16 @@ fn parse_action(text: &str) -> Result<Action, String> {
     match values[..] {
         [gas, brake, steer] => Ok(Action::new(gas, brake, steer)),
         _ => Err(format!("`{text}`: expected GAS,BRAKE,STEER")),
+    }
+}
+
+/// Seconds to hold keys: finite, at most an hour (a `Duration` of infinity or NaN panics).
+fn parse_seconds(text: &str) -> Result<f64, String> {
+    let seconds: f64 = text.parse().map_err(|e| format!("`{text}`: {e}"))?;
+    if (0.0..=3600.0).contains(&seconds) {
+        Ok(seconds)
+    } else {
+        Err(format!("`{text}`: give a number of seconds from 0 to 3600"))
     }
 }
 
@@ -67,7 +77,7 @@ pub fn run(args: KeysArgs, configured: &KeyboardConfig) -> anyhow::Result<()> {
         "holding {:?} for {} s (Ctrl-C lets go)",
         args.action, args.seconds
     );
-    let until = Instant::now() + Duration::from_secs_f64(args.seconds.max(0.0));
+    let until = Instant::now() + Duration::from_secs_f64(args.seconds);
     while Instant::now() < until && !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(10));
     }

@@ -371,3 +371,50 @@ fn a_worker_without_credentials_says_where_they_come_from() {
     );
 }
 
+#[test]
+fn keys_for_an_infinite_or_nan_time_is_a_clear_error_not_a_panic() {
+    for seconds in ["inf", "NaN", "-1", "1e12"] {
+        let out = rtrl(&["keys", &format!("--seconds={seconds}")]);
+        assert_eq!(out.status.code(), Some(2), "{seconds}");
+        let stderr = text(&out.stderr);
+        assert!(
+            stderr.contains("--seconds") && stderr.contains("from 0 to 3600"),
+            "{seconds}: {stderr}"
+        );
+        assert!(!stderr.contains("panicked"), "{stderr}");
+    }
+}
+
+#[test]
+fn a_sim_of_width_zero_or_a_track_of_a_trillion_metres_is_a_config_error_not_a_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let track = dir.path().join("huge.toml");
+    std::fs::write(
+        &track,
+        "name = \"huge\"\nsegments = [{ straight = 1e12 }]\n",
+    )
+    .unwrap();
+    let cases = [
+        ("[sim]\nwidth = 0\n", "width 0"),
+        (
+            &format!("[sim]\ntrack = {:?}\n", track.display().to_string()),
+            "straight of 1000000000000 m",
+        ),
+    ];
+    for (config, expected) in cases {
+        let path = dir.path().join("rtrl.toml");
+        std::fs::write(&path, config).unwrap();
+        let out = rtrl(&[
+            "--config",
+            path.to_str().unwrap(),
+            "bench",
+            "--env",
+            "--steps",
+            "2",
+        ]);
+        let stderr = text(&out.stderr);
+        assert!(!out.status.success(), "{config}");
+        assert!(stderr.contains(expected), "{config}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{stderr}");
+    }
+}

@@ -63,6 +63,35 @@ impl Default for SimConfig {
     }
 }
 
+impl SimConfig {
+    /// The frame's size, the episode's length and the start's spread within what the world
+    /// can draw and drive.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let sides = 16..=4096;
+        if !sides.contains(&self.width) || !sides.contains(&self.height) {
+            return Err(EnvError::Setup(format!(
+                "[sim] width {} and height {}: each from 16 to 4096 pixels",
+                self.width, self.height
+            )));
+        }
+        if self.ep_max_length == 0 {
+            return Err(EnvError::Setup(
+                "[sim] ep_max_length must be positive".into(),
+            ));
+        }
+        let lateral = (0.0..=100.0).contains(&self.start_lateral);
+        let heading = (0.0..=180.0).contains(&self.start_heading);
+        if !lateral || !heading {
+            return Err(EnvError::Setup(format!(
+                "[sim] start_lateral {} (metres, 0 to 100) and start_heading {} (degrees, 0 to \
+                 180)",
+                self.start_lateral, self.start_heading
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// How the synthetic world takes actions.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -118,6 +147,7 @@ pub struct SimEnv {
 
 impl SimEnv {
     pub fn new(config: &SimConfig, settings: &RacingSettings, seed: u64) -> Result<Self, EnvError> {
+        config.validate()?;
         settings.timing.validate()?;
         let track = Arc::new(tracks::find(&config.track)?);
         let world =

@@ -151,32 +151,42 @@ pub struct Projection {
     pub offset: [f64; 2],
 }
 
+/// A track's length at most (and a straight's, a radius's), metres: its centreline is held
+/// sampled, a few MB at this length.
+const MAX_LENGTH: f64 = 100_000.0;
+/// A track's width at most, metres.
+const MAX_WIDTH: f64 = 1_000.0;
+
 impl Track {
     pub fn build(spec: &TrackSpec) -> Result<Self, TrackError> {
         let invalid = |problem: String| TrackError::Invalid {
             name: spec.name.clone(),
             problem,
         };
-        if spec.width.is_nan() || spec.width <= 2.0 || spec.border.is_nan() || spec.border <= 0.0 {
+        let width = spec.width > 2.0 && spec.width <= MAX_WIDTH;
+        let border = spec.border > 0.0 && spec.border <= MAX_WIDTH;
+        if !width || !border {
             return Err(invalid(format!(
-                "width {} and border {} must be positive (width above 2 m)",
+                "width {} and border {} must be positive (width above 2 m), each at most \
+                 {MAX_WIDTH} m",
                 spec.width, spec.border
             )));
         }
         let half_width = spec.width / 2.0;
         for segment in &spec.segments {
             match *segment {
-                Segment::Straight { straight } if straight.is_nan() || straight <= 0.0 => {
-                    return Err(invalid(format!("straight of {straight} m")));
+                Segment::Straight { straight } if !(straight > 0.0 && straight <= MAX_LENGTH) => {
+                    return Err(invalid(format!(
+                        "straight of {straight} m (from 0 to {MAX_LENGTH} m)"
+                    )));
                 }
                 Segment::Turn { turn, radius }
-                    if radius.is_nan()
-                        || radius < half_width + 2.0
+                    if !(half_width + 2.0..=MAX_LENGTH).contains(&radius)
                         || turn == 0.0
-                        || turn.is_nan() =>
+                        || !(-3600.0..=3600.0).contains(&turn) =>
                 {
                     return Err(invalid(format!(
-                        "turn of {turn}° on radius {radius} m: the radius must be at least half the width + 2 m ({} m)",
+                        "turn of {turn}° on radius {radius} m: the radius must be at least half the width + 2 m ({} m) and at most {MAX_LENGTH} m, the turn within ±3600°",
                         half_width + 2.0
                     )));
                 }
@@ -207,6 +217,12 @@ impl Track {
             s0 += length;
         }
         let total = s0;
+        if total > MAX_LENGTH {
+            return Err(invalid(format!(
+                "{total:.0} m long: at most {MAX_LENGTH} m (its centreline is sampled every \
+                 {SAMPLE_SPACING} m)"
+            )));
+        }
         let samples = (total / SAMPLE_SPACING).round() as usize + usize::from(!spec.closed);
         let piece_at = |s: f64| {
             let found = piece_starts.partition_point(|&(start, ..)| start <= s);
