@@ -138,7 +138,7 @@ pub fn train(args: TrainArgs, config: &Config) -> anyhow::Result<()> {
     );
 
     let stop = crate::stop::stop_flag()?;
-    let mut log = RunLog::open(&dir)?;
+    let mut log = RunLog::open(&dir, trainer.counters().env_steps)?;
     let mut progress = Progress::new(config.train.steps as u64, &log);
     progress.set_position(trainer.counters().env_steps);
     let mut failure = None;

@@ -134,7 +134,7 @@ pub fn run_trainer(
     stop: &AtomicBool,
     dir: &Path,
 ) -> anyhow::Result<()> {
-    let mut log = RunLog::open(dir)?;
+    let mut log = RunLog::open(dir, trainer.learning().counters().env_steps)?;
     let mut progress = Progress::new(trainer.learning().config().steps as u64, &log);
     progress.set_position(trainer.learning().counters().env_steps);
     let mut failure = None;

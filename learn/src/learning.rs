@@ -18,7 +18,8 @@ use crate::learner::{Learner, UpdateReport};
 use crate::memory::{ReplayMemory, Transition};
 use crate::run_folder::{
     CHECKPOINT_DIR, COUNTERS_KEY, LATEST_POLICY_FILE, LEARNER_FILE, LEARNER_KEY, MEMORY_FILE,
-    NEXT_CHECKPOINT_DIR, PREVIOUS_CHECKPOINT_DIR, UpdateStats, remove_folder, rename_synced,
+    NEXT_CHECKPOINT_DIR, POLICY_FILE, PREVIOUS_CHECKPOINT_DIR, UpdateStats, remove_folder,
+    rename_synced,
 };
 
 /// Progress counters, saved in checkpoints.
@@ -116,13 +117,17 @@ impl Learning {
                 continue;
             }
             match self.resume_from(&folder) {
-                Ok(()) if set == CHECKPOINT_DIR => return Ok(()),
+                Ok(()) if set == CHECKPOINT_DIR => {
+                    self.keep_the_policy_files_best();
+                    return Ok(());
+                }
                 Ok(()) => {
                     tracing::warn!(
                         "resumed from {} at env step {}: the last checkpoint was cut off",
                         folder.display(),
                         self.counters.env_steps
                     );
+                    self.keep_the_policy_files_best();
                     return Ok(());
                 }
                 Err(error) => {
@@ -131,6 +136,23 @@ impl Learning {
             }
         }
         Err(newest_error.expect("checkpoint/ was tried"))
+    }
+
+    /// The policy file's score as the best, where it beats the checkpoint's: an evaluation
+    /// after the last checkpoint wrote it, and a resumed run must not replace it with a worse
+    /// one. (The file keeps the counters it was written with.)
+    fn keep_the_policy_files_best(&mut self) {
+        let Ok(file) = TensorFile::read(&self.dir.join(POLICY_FILE)) else {
+            return;
+        };
+        let Ok(written) = parse_json::<Counters>(&file, COUNTERS_KEY) else {
+            return;
+        };
+        if let Some(best) = written.best
+            && self.counters.best.is_none_or(|ours| best.beats(&ours))
+        {
+            self.counters.best = Some(best);
+        }
     }
 
     /// [`Learning::resume`] from one checkpoint set.
@@ -498,5 +520,30 @@ mod tests {
             targets_are_the_critics(&resumed),
             "two updates after the lap, resumed: τ = 1"
         );
+    }
+
+    #[test]
+    fn a_resumed_run_keeps_a_better_policy_written_after_its_last_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let score = |mean_return| Score {
+            mean_return,
+            mean_lap_time: None,
+            env_steps: 0,
+        };
+        let mut run = learning(dir.path());
+        run.counters.best = Some(score(5.0));
+        run.save().unwrap();
+        // An evaluation after the checkpoint beat it; then the run was killed.
+        run.counters.best = Some(score(9.0));
+        run.write_policy(&dir.path().join(POLICY_FILE)).unwrap();
+        let mut resumed = learning(dir.path());
+        resumed.resume().unwrap();
+        assert_eq!(resumed.counters.best.map(|b| b.mean_return), Some(9.0));
+        // A worse policy file than the checkpoint's best changes nothing.
+        run.counters.best = Some(score(1.0));
+        run.write_policy(&dir.path().join(POLICY_FILE)).unwrap();
+        let mut resumed = learning(dir.path());
+        resumed.resume().unwrap();
+        assert_eq!(resumed.counters.best.map(|b| b.mean_return), Some(5.0));
     }
 }

@@ -358,6 +358,33 @@ fn append(path: &Path) -> Result<BufWriter<File>, RunFolderError> {
     Ok(BufWriter::new(file))
 }
 
+/// Rewrites the JSON-lines report at `path` (if any) without its lines past `env_steps`.
+fn drop_lines_past(path: &Path, env_steps: u64) -> Result<(), RunFolderError> {
+    let Ok(text) = fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let past = |line: &str| {
+        serde_json::from_str::<serde_json::Value>(line)
+            .ok()
+            .and_then(|value| value["env_steps"].as_u64())
+            .is_some_and(|steps| steps > env_steps)
+    };
+    let kept: Vec<&str> = text.lines().filter(|line| !past(line)).collect();
+    if kept.len() == text.lines().count() {
+        return Ok(());
+    }
+    tracing::info!(
+        dropped = text.lines().count() - kept.len(),
+        file = %path.display(),
+        "resumed at env step {env_steps}: dropped the report lines after it (written again)"
+    );
+    let mut rewritten = kept.join("\n");
+    if !rewritten.is_empty() {
+        rewritten.push('\n');
+    }
+    write_atomically(path, rewritten.as_bytes())
+}
+
 /// The writer of a run's reports: `episodes.jsonl`, `updates.jsonl`, `best_lap.json` and the
 /// TensorBoard scalars, appended to when a run is resumed.
 pub struct RunLog {
@@ -372,8 +399,15 @@ pub struct RunLog {
 }
 
 impl RunLog {
-    pub fn open(dir: &Path) -> Result<Self, RunFolderError> {
+    /// The reports of the run in `dir`, whose learning stands at `env_steps` (0: a new run; a
+    /// resumed run: its checkpoint's). Lines past it — written after the last checkpoint by a
+    /// session that was then cut off, and about to be written again — are dropped first, so
+    /// that a resumed run's reports hold each episode and update once.
+    pub fn open(dir: &Path, env_steps: u64) -> Result<Self, RunFolderError> {
         fs::create_dir_all(dir).map_err(io_error(dir))?;
+        for file in [EPISODES_FILE, UPDATES_FILE] {
+            drop_lines_past(&dir.join(file), env_steps)?;
+        }
         let best_lap = read_best_lap(dir).ok().flatten().map(|lap| lap.lap_time);
         // A resumed run keeps its first finish and its count of laps.
         let finished: Vec<f64> = read_jsonl::<EpisodeReport>(&dir.join(EPISODES_FILE))
@@ -563,7 +597,7 @@ mod tests {
     #[test]
     fn a_run_log_reopened_keeps_its_first_finish_and_best_lap() {
         let dir = tempfile::tempdir().unwrap();
-        let mut log = RunLog::open(dir.path()).unwrap();
+        let mut log = RunLog::open(dir.path(), 0).unwrap();
         log.record(&TrainEvent::Episode(&episode(0, false, None)))
             .unwrap();
         log.record(&TrainEvent::Episode(&episode(1, true, Some(30.0))))
@@ -576,13 +610,33 @@ mod tests {
             .unwrap();
         drop(log);
 
-        let reopened = RunLog::open(dir.path()).unwrap();
+        let reopened = RunLog::open(dir.path(), 1000).unwrap();
         assert_eq!(reopened.first_finish_seconds(), Some(20.0));
         assert_eq!(reopened.best_lap(), Some(28.5));
         let best = read_best_lap(dir.path()).unwrap().unwrap();
         assert_eq!(best.positions, vec![[1.0, 2.0], [3.0, 4.0]]);
         let lines: Vec<EpisodeReport> = read_jsonl(&dir.path().join(EPISODES_FILE)).unwrap();
         assert_eq!(lines.len(), 3);
+    }
+
+    #[test]
+    fn a_run_log_reopened_at_its_checkpoint_drops_the_lines_written_after_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut log = RunLog::open(dir.path(), 0).unwrap();
+        for k in 0..5 {
+            log.record(&TrainEvent::Episode(&episode(k, k == 3, Some(30.0))))
+                .unwrap();
+        }
+        drop(log);
+        // Checkpointed at 200 steps (episodes 0 and 1), killed at 500.
+        let resumed = RunLog::open(dir.path(), 200).unwrap();
+        let lines: Vec<EpisodeReport> = read_jsonl(&dir.path().join(EPISODES_FILE)).unwrap();
+        assert_eq!(lines.iter().map(|e| e.episode).collect::<Vec<_>>(), [0, 1]);
+        assert_eq!(
+            resumed.first_finish_seconds(),
+            None,
+            "episode 3's finish is gone"
+        );
     }
 
     #[test]
