@@ -1,6 +1,8 @@
 //! Observation builders shared by the live loop and the synthetic env, and the
 //! action buffer every racing observation ends with (§4).
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use capture::{FrameStack, Lidar, LidarConfig, LidarHistory, Pixels, StackConfig};
 use reward::Telemetry;
 use serde::{Deserialize, Serialize};
@@ -9,6 +11,43 @@ use super::{EnvError, ImageShape, Observation, ObservationSpace};
 
 /// Scales of the reference system: km/h, gear and rpm to about unit size.
 const SPEED_SCALE: f32 = 1.0 / 1000.0;
+/// An observation float at most this large: far beyond any scan or speed, short of what a
+/// network's arithmetic turns into infinity.
+const MAX_OBSERVATION_FLOAT: f32 = 1e6;
+
+/// Observation floats that were not finite (a telemetry packet's NaN speed, say), replaced.
+static NON_FINITE_INPUTS: AtomicU64 = AtomicU64::new(0);
+
+/// How many observation floats this process replaced because they were NaN or infinite.
+pub fn non_finite_inputs() -> u64 {
+    NON_FINITE_INPUTS.load(Ordering::Relaxed)
+}
+
+/// NaN becomes 0 and ±infinity (or anything past ±[`MAX_OBSERVATION_FLOAT`]) the bound, so
+/// that neither the replay memory nor the policy sees them; each one is counted, and warned of
+/// (the first, then every 1,000th).
+fn sanitise(floats: &mut [f32]) {
+    for x in floats
+        .iter_mut()
+        .filter(|x| !x.is_finite() || x.abs() > MAX_OBSERVATION_FLOAT)
+    {
+        let replaced = if x.is_nan() {
+            0.0
+        } else {
+            x.clamp(-MAX_OBSERVATION_FLOAT, MAX_OBSERVATION_FLOAT)
+        };
+        let count = NON_FINITE_INPUTS.fetch_add(1, Ordering::Relaxed) + 1;
+        if count % 1000 == 1 {
+            tracing::warn!(
+                value = %x,
+                replaced_with = replaced,
+                count,
+                "an observation float was not finite (telemetry or capture): replaced"
+            );
+        }
+        *x = replaced;
+    }
+}
 const GEAR_SCALE: f32 = 1.0 / 10.0;
 const RPM_SCALE: f32 = 1.0 / 10_000.0;
 
@@ -166,6 +205,7 @@ impl ObservationBuilder {
                 let mut floats = vec![0.0; 1 + history.len()];
                 floats[0] = speed;
                 history.write_to(&mut floats[1..]);
+                sanitise(&mut floats);
                 Ok(Observation {
                     floats,
                     images: None,
@@ -177,12 +217,14 @@ impl ObservationBuilder {
                 } else {
                     stack.push(pixels);
                 }
+                let mut floats = vec![
+                    speed,
+                    telemetry.gear * GEAR_SCALE,
+                    telemetry.rpm * RPM_SCALE,
+                ];
+                sanitise(&mut floats);
                 Ok(Observation {
-                    floats: vec![
-                        speed,
-                        telemetry.gear * GEAR_SCALE,
-                        telemetry.rpm * RPM_SCALE,
-                    ],
+                    floats,
                     images: Some(stack.images().flatten().copied().collect()),
                 })
             }
@@ -306,6 +348,41 @@ mod tests {
         assert_eq!(gas, 0.0, "the road ahead is short");
         floats[1 + 5 + 2] = 1.0; // straight ahead is longest
         assert_eq!(follow_the_gap(&floats, 5, 2, 60.0), [1.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn a_nan_or_infinite_speed_reaches_no_observation_and_is_counted() {
+        let (width, height) = (64, 32);
+        let rgba = vec![128u8; 4 * width * height];
+        let pixels = capture::RgbaPixels::new(&rgba, width, height);
+        for pipeline in [Pipeline::Lidar, Pipeline::Images] {
+            let mut builder = ObservationBuilder::new(
+                pipeline,
+                &LidarConfig::default(),
+                &StackConfig::default(),
+                width,
+                height,
+            )
+            .unwrap();
+            for (speed, expected) in [
+                (f32::NAN, 0.0),
+                (f32::INFINITY, MAX_OBSERVATION_FLOAT),
+                (f32::NEG_INFINITY, -MAX_OBSERVATION_FLOAT),
+            ] {
+                let before = non_finite_inputs();
+                let telemetry = Telemetry {
+                    speed,
+                    ..Telemetry::default()
+                };
+                let observation = builder.observe(&pixels, &telemetry).unwrap();
+                assert!(
+                    observation.floats.iter().all(|x| x.is_finite()),
+                    "{pipeline:?}"
+                );
+                assert_eq!(observation.floats[0], expected, "{pipeline:?} {speed}");
+                assert!(non_finite_inputs() > before);
+            }
+        }
     }
 
     #[test]
