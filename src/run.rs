@@ -186,6 +186,17 @@ pub fn drive<E: Env>(
     episodes: usize,
     stop: &AtomicBool,
 ) -> anyhow::Result<Driven> {
+    let input = policy::InputShape::from(&env.observation_space());
+    policy
+        .shape()
+        .check_fits(&input, env.action_space().dim)
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "{}: the policy file's stored config does not make the observations its actor \
+                 was trained on (edited, or written by another rtrl)",
+                e.0
+            )
+        })?;
     let mut laps = Vec::with_capacity(episodes);
     for k in 0..episodes {
         let Some(mut evaluation) = evaluate_until(env, |o| policy.act(o), Some(k as u64), stop)?

@@ -418,3 +418,44 @@ fn a_sim_of_width_zero_or_a_track_of_a_trillion_metres_is_a_config_error_not_a_p
         assert!(!stderr.contains("panicked"), "{stderr}");
     }
 }
+
+#[cfg(feature = "torch")]
+#[test]
+fn a_policy_whose_stored_config_makes_other_observations_is_refused_naming_both_sizes() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/policies/oval-keys.safetensors"
+    );
+    let file = learn::checkpoint::TensorFile::read(std::path::Path::new(shipped)).unwrap();
+    let config = file.metadata(learn::run_folder::CONFIG_KEY).unwrap();
+    assert!(config.contains("beams = 19"), "{config}");
+    let mut metadata: std::collections::BTreeMap<String, String> =
+        file.metadata.clone().into_iter().collect();
+    metadata.insert(
+        learn::run_folder::CONFIG_KEY.into(),
+        config.replace("beams = 19", "beams = 9"),
+    );
+    let tensors: Vec<(String, tch::Tensor)> = file
+        .tensors
+        .iter()
+        .map(|(name, tensor)| (name.clone(), tensor.shallow_clone()))
+        .collect();
+    let edited = dir.path().join("edited.safetensors");
+    learn::checkpoint::write(&edited, &tensors, metadata).unwrap();
+    let out = rtrl(&[
+        "run",
+        "--policy",
+        edited.to_str().unwrap(),
+        "--episodes",
+        "1",
+    ]);
+    assert!(!out.status.success());
+    let stderr = text(&out.stderr);
+    assert!(
+        stderr.contains("the policy reads 83 observation floats")
+            && stderr.contains("this env gives 43 floats"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}

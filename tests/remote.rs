@@ -394,13 +394,21 @@ fn a_trainer_stopped_by_a_server_that_refuses_it_saves_what_it_learnt() {
     let mut trainer = start_trainer(&config, port, &run, false);
     let mut worker = start_worker(&config, port, "w", "31", &[]);
     worker.wait_for(" in use (", Duration::from_secs(120));
-    // The server comes back with another trainer token: the trainer's reconnection is
+    // The server comes back with another trainer's token: the trainer's reconnection is
     // refused, which no backoff cures.
     server.kill();
-    let other = dir.path().join("other-token");
-    std::fs::write(&other, "0123456789abcdef0123456789abcdef\n").unwrap();
+    let users = std::fs::read_to_string(dir.path().join("creds/users")).unwrap();
+    let other_users: String = users
+        .lines()
+        .map(|line| match line.strip_prefix("trainer ") {
+            Some(_) => "trainer 0123456789abcdef0123456789abcdef\n".to_string(),
+            None => format!("{line}\n"),
+        })
+        .collect();
+    let other = dir.path().join("other-users");
+    learn::run_folder::write_private(&other, other_users.as_bytes()).unwrap();
     let other = other.to_str().unwrap();
-    let _server = start_server(&config, port, &["--trainer-token-file", other]);
+    let _server = start_server(&config, port, &["--users", other]);
     let status = trainer.wait(Duration::from_secs(60));
     assert!(!status.success(), "{:#?}", trainer.lines());
     let learnt: u64 = episodes(&run)

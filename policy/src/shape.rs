@@ -110,6 +110,26 @@ impl PolicyShape {
         }
     }
 
+    /// Whether the actor reads what an env whose observations are `input` and actions
+    /// `action_dim` long gives and takes; the error names both sides.
+    pub fn check_fits(&self, input: &InputShape, action_dim: usize) -> Result<(), ShapeError> {
+        if (self.observation_dim, self.images, self.action_dim)
+            == (input.floats, input.images, action_dim)
+        {
+            return Ok(());
+        }
+        Err(ShapeError(format!(
+            "the policy reads {} observation floats and images {:?} and makes {} actions; this \
+             env gives {} floats and images {:?} and takes {}",
+            self.observation_dim,
+            self.images,
+            self.action_dim,
+            input.floats,
+            input.images,
+            action_dim
+        )))
+    }
+
     /// The largest actor built from a shape: 50 million parameters (200 MB of f32; rtrl's
     /// default lidar actor has 88 thousand, its CNN actor 1.4 million).
     pub const MAX_PARAMETERS: usize = 50_000_000;
