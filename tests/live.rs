@@ -683,3 +683,41 @@ fn bench_live_times_the_loop_on_the_sim_window_in_step_and_continuous_capture() 
         }
     }
 }
+
+#[test]
+fn keys_a_killed_process_left_held_are_let_go_by_release_every_key_anywhere() {
+    let Some(_display) = take_display() else {
+        return;
+    };
+    let (_sim, address) = start_sim(&["--track", "oval"]);
+    focus_sim_window();
+    let mut stream = telemetry_stream(&address);
+    let mut holding = Running(
+        Command::new(env!("CARGO_BIN_EXE_rtrl"))
+            .args(["keys", "--action", "1,0,0", "--seconds", "60"])
+            .env_remove("RTRL_CONFIG")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("start rtrl keys"),
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while newest_frame(&mut stream).gas != 1.0 {
+        assert!(Instant::now() < deadline, "rtrl keys never pressed gas");
+    }
+    // Killed as Windows ends a process whose console closed: no unwinding, no release. XTEST
+    // keys outlive their client: the accelerator stays held.
+    holding.0.kill().unwrap();
+    holding.0.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(newest_frame(&mut stream).gas, 1.0, "held after the kill");
+    // What rtrl's console handler does before Windows ends the process.
+    control::keyboard::release_every_key_anywhere().unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let after = newest_frame(&mut stream);
+    assert_eq!(
+        (after.gas, after.brake, after.steer),
+        (0.0, 0.0, 0.0),
+        "{after:?}"
+    );
+}

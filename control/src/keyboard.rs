@@ -82,6 +82,20 @@ enum Key {
 }
 
 impl Key {
+    /// Every key rtrl presses, in any layout.
+    const ALL: [Key; 10] = [
+        Key::Up,
+        Key::Down,
+        Key::Left,
+        Key::Right,
+        Key::W,
+        Key::S,
+        Key::A,
+        Key::D,
+        Key::Delete,
+        Key::Backspace,
+    ];
+
     /// The key's scan code (set 1, as Windows numbers them) and whether it is an extended key
     /// (an `E0` prefix: the arrows and Delete of the navigation block).
     #[cfg(windows)]
@@ -185,6 +199,22 @@ impl KeySender {
             )))
         }
     }
+}
+
+/// Sends a release of every key rtrl presses, in any layout, from a sender of its own: for a
+/// process about to end without unwinding (on Windows, a closed console, a logoff or a
+/// shutdown end the process as soon as the console handler returns), or a key another process
+/// left held. Tries them all; the first error.
+pub fn release_every_key_anywhere() -> Result<(), ControlError> {
+    let mut sender = KeySender::new()?;
+    let mut first = Ok(());
+    for key in Key::ALL {
+        let released = sender.send(key, false);
+        if first.is_ok() {
+            first = released;
+        }
+    }
+    first
 }
 
 /// The four driving keys, in the order of [`Keys::held`].
