@@ -148,13 +148,14 @@ class LiveEnv(RtrlEnv):
     ...}``) and starts the next with its action; call it again within the step to stay in
     time. ``wait()`` pauses the game and lets go of every key; ``benchmarks()`` is the loop's
     timing report. Ctrl-C lets go of every key of every open live env before it raises
-    ``KeyboardInterrupt``, and closing the env (or the interpreter exiting) does too."""
+    ``KeyboardInterrupt``, SIGTERM before it ends the process, and closing the env (or the
+    interpreter exiting) does too."""
 
     def __init__(self, world: str = "live", **kwargs: Any):
         super().__init__(world, **kwargs)
         self.metadata = {**self.metadata, "render_fps": 1.0 / self._time_step}
         _LIVE_ENVS.add(self)
-        _release_keys_on_ctrl_c()
+        _release_keys_on_signals()
 
     def wait(self) -> None:
         """Pauses the world after the step in flight and lets go of its controls; the next
@@ -169,24 +170,39 @@ class LiveEnv(RtrlEnv):
 
 
 _LIVE_ENVS: weakref.WeakSet[LiveEnv] = weakref.WeakSet()
-_previous_sigint = None
+_previous_handlers: dict[int, Any] = {}
 
 
-def _release_keys_on_ctrl_c() -> None:
-    """Puts ``_on_sigint`` before the SIGINT handler in place (once, from the main thread)."""
-    global _previous_sigint
-    if _previous_sigint is not None or threading.current_thread() is not threading.main_thread():
+def _release_keys_on_signals() -> None:
+    """Puts ``_on_signal`` before the SIGINT and SIGTERM handlers in place (once, from the main
+    thread)."""
+    if _previous_handlers or threading.current_thread() is not threading.main_thread():
         return
-    _previous_sigint = signal.getsignal(signal.SIGINT)
-    signal.signal(signal.SIGINT, _on_sigint)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        _previous_handlers[signum] = signal.getsignal(signum)
+        signal.signal(signum, _on_signal)
 
 
-def _on_sigint(signum, frame):
+def _release_every_key() -> None:
     for env in list(_LIVE_ENVS):
         try:
             env.wait()
         except Exception:  # noqa: BLE001 — closed already, or in use: it lets go when it ends
             pass
-    if callable(_previous_sigint):
-        return _previous_sigint(signum, frame)
-    raise KeyboardInterrupt
+
+
+def _on_signal(signum, frame):
+    """Every open live env lets go of its keys, then the signal does what it did before:
+    Ctrl-C raises ``KeyboardInterrupt`` (or runs the script's own handler); SIGTERM ends the
+    process as SIGTERM does (or runs the script's own handler)."""
+    _release_every_key()
+    previous = _previous_handlers.get(signum)
+    if callable(previous):
+        return previous(signum, frame)
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    if previous == signal.SIG_IGN:
+        return None
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
+    return None

@@ -138,3 +138,17 @@ def test_a_script_that_dies_of_an_exception_lets_every_key_go(sim_window):
     finally:
         driver.kill()
         driver.wait()
+
+
+def test_sigterm_lets_every_key_go_and_ends_the_script_as_sigterm_does(sim_window):
+    stream = telemetry(sim_window.address)
+    driver = start_driver(sim_window.address, "terminate")
+    try:
+        wait_for_gas(stream)
+        driver.send_signal(signal.SIGTERM)
+        assert driver.wait(timeout=10) == -signal.SIGTERM
+        time.sleep(0.2)
+        assert newest_controls(stream) == (0.0, 0.0, 0.0)
+    finally:
+        driver.kill()
+        driver.wait()
