@@ -131,9 +131,9 @@ pub fn serve(args: ServeArgs, config: &Config) -> anyhow::Result<()> {
         )?;
         let key = given(&args.key, &remote.key)
             .context("the server needs its private key: set [remote] key (or --key)")?;
-        for file in [cert, key] {
-            std::fs::metadata(file).with_context(|| format!("reading {}", file.display()))?;
-        }
+        std::fs::metadata(cert).with_context(|| format!("reading {}", cert.display()))?;
+        // The private key: the owner's alone, or refused with the chmod that fixes it.
+        credentials::read_private(key)?;
         Some((absolute(cert)?, absolute(key)?))
     };
     let store = absolute(args.store.as_deref().unwrap_or(&remote.store))?;

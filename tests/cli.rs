@@ -459,3 +459,34 @@ fn a_policy_whose_stored_config_makes_other_observations_is_refused_naming_both_
     );
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
+
+#[test]
+fn serve_refuses_a_key_or_users_file_that_others_may_read_and_says_how_to_fix_it() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let creds = dir.path().join("creds");
+    let made = rtrl(&["serve", "--gen-cert", creds.to_str().unwrap()]);
+    assert!(made.status.success(), "{}", text(&made.stderr));
+    for file in ["server.key", "users"] {
+        let path = creds.join(file);
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o644)).unwrap();
+        let out = rtrl(&[
+            "serve",
+            "--cert",
+            creds.join("server.crt").to_str().unwrap(),
+            "--key",
+            creds.join("server.key").to_str().unwrap(),
+            "--users",
+            creds.join("users").to_str().unwrap(),
+            "--store",
+            dir.path().join("store").to_str().unwrap(),
+        ]);
+        assert!(!out.status.success(), "{file}");
+        let stderr = text(&out.stderr);
+        assert!(
+            stderr.contains(&format!("chmod 600 {}", path.display())),
+            "{file}: {stderr}"
+        );
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+    }
+}

@@ -272,3 +272,16 @@ impl RemoteError {
         matches!(self, RemoteError::Unreachable { .. })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn peer_strings_in_logs_are_cut_to_64_characters_and_escaped() {
+        assert_eq!(truncated("w1"), "w1");
+        let long = truncated(&"x".repeat(10_000));
+        assert_eq!(long.chars().count(), 65, "64 and the ellipsis");
+        assert_eq!(truncated("a\nforged log line"), "a\\nforged log line");
+    }
+}

@@ -5,8 +5,8 @@ use std::collections::HashMap;
 use env::{ImageShape, ObservationSpace};
 use policy::{CnnShape, Policy, PolicyShape, Weights};
 
-use super::RemoteError;
 use super::proto;
+use super::{RemoteError, truncated};
 
 /// An actor's tensors (a learner's `policy_state`) as plain weights.
 #[cfg(feature = "trainer")]
@@ -124,16 +124,17 @@ pub fn decode(
             .try_fold(1i64, |n, &d| (d >= 0).then(|| n.checked_mul(d)).flatten())
             .ok_or_else(|| {
                 fail(format!(
-                    "{} has a bad shape {:?}",
-                    tensor.name, tensor.shape
+                    "{} has a bad shape {}",
+                    truncated(&tensor.name),
+                    truncated(&format!("{:?}", tensor.shape))
                 ))
             })?;
         if len.checked_mul(4) != Some(tensor.data.len() as i64) {
             return Err(fail(format!(
-                "{} has {} bytes for shape {:?}",
-                tensor.name,
+                "{} has {} bytes for shape {}",
+                truncated(&tensor.name),
                 tensor.data.len(),
-                tensor.shape
+                truncated(&format!("{:?}", tensor.shape))
             )));
         }
         let values: Vec<f32> = tensor
@@ -220,5 +221,15 @@ mod tests {
         overflowing.tensors[0].data.clear();
         let error = decode(&overflowing).unwrap_err();
         assert!(error.to_string().contains("0 bytes for shape"), "{error}");
+        // 60,000 × 60,000 floats named by a megabyte: refused, and the message stays short.
+        let mut named = broadcast(vec![8]);
+        named.tensors[0].name = "n".repeat(1 << 20);
+        named.tensors[0].shape = vec![60_000; 1000];
+        let error = decode(&named).unwrap_err().to_string();
+        assert!(
+            error.len() < 300 && error.contains("bad shape"),
+            "{}",
+            error.len()
+        );
     }
 }

@@ -234,8 +234,8 @@ mod tests {
 
     #[test]
     fn the_struct_allowance_holds_a_full_batch_of_small_steps() {
-        let per_observation = size_of::<proto::Step>() + size_of::<proto::Segment>();
-        assert!(2 * MAX_BATCH_STEPS * per_observation <= STRUCT_ALLOWANCE);
+        // Twice a step's struct: a `Vec` of them growing by doubling.
+        assert!(2 * MAX_BATCH_STEPS * size_of::<proto::Step>() <= STRUCT_ALLOWANCE);
     }
 
     #[test]
