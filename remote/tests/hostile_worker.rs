@@ -87,6 +87,11 @@ struct SetUp {
 
 impl SetUp {
     fn new(dir: &Path) -> Self {
+        Self::with_connections(dir, RemoteConfig::default().max_connections_per_account)
+    }
+
+    /// A set-up whose accounts take `per_account` connections each.
+    fn with_connections(dir: &Path, per_account: usize) -> Self {
         let names: Vec<String> = WORKERS.iter().map(|s| s.to_string()).collect();
         let generated = credentials::generate(&[], &names).unwrap();
         let private = |name: &str, text: &str| {
@@ -115,6 +120,7 @@ impl SetUp {
             backoff_max: 0.5,
             max_message_bytes: 1 << 20,
             queue_bytes: 64 << 20,
+            max_connections_per_account: per_account,
             ..RemoteConfig::default()
         };
         let setup = ServerSetup {
@@ -648,5 +654,29 @@ fn a_trainer_learns_on_when_its_streams_are_deleted_or_purged_and_the_server_res
         checks.join().unwrap();
         honest_worker.join().unwrap().unwrap();
         trained.unwrap();
+    });
+}
+
+#[test]
+fn one_workers_credential_cannot_take_every_connection() {
+    let dir = tempfile::tempdir().unwrap();
+    let setup = SetUp::with_connections(dir.path(), 4);
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let connect = |user: &'static str| {
+            let credentials = setup.credentials(user);
+            let (address, config) = (setup.server.address.clone(), setup.config.clone());
+            async move { nats::connect(&address, &credentials, &config, user).await }
+        };
+        let mut held = Vec::new();
+        for _ in 0..4 {
+            held.push(connect("mallory").await.expect("within its account's limit"));
+        }
+        let refused = connect("mallory").await;
+        assert!(refused.is_err(), "a fifth connection of one account");
+        // The other accounts' slots are theirs.
+        let trainer = connect("trainer").await.expect("the trainer connects");
+        let honest = connect("honest").await.expect("an honest worker connects");
+        drop((held, trainer, honest));
     });
 }
