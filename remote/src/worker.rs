@@ -739,3 +739,100 @@ async fn in_process_watch(mut weights: watch::Receiver<Option<Arc<Weights>>>, mu
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use env::Pendulum;
+    use policy::{CnnShape, PolicyShape};
+
+    use super::*;
+    use crate::signing::SigningKey;
+
+    /// An `Accept` for the pendulum, and what reaches its env loop.
+    fn accept() -> (Accept, mpsc::Receiver<NetEvent>) {
+        let env = Pendulum::new(200, 0);
+        let (events, incoming) = mpsc::channel();
+        let accept = Accept {
+            space: env.observation_space(),
+            action_dim: env.action_space().dim,
+            events,
+            have: (0, 0),
+            skipped: RateLimitedWarning::new(),
+        };
+        (accept, incoming)
+    }
+
+    /// Weights of an untrained pendulum actor of `run` and `version`, encoded, with headers
+    /// signed by `key`.
+    fn signed(key: &SigningKey, run: u64, version: u64) -> (async_nats::HeaderMap, Vec<u8>) {
+        let env = Pendulum::new(200, 0);
+        let shape = PolicyShape {
+            observation_dim: env.observation_space().float_len(),
+            images: None,
+            action_dim: env.action_space().dim,
+            hidden: vec![4],
+            cnn: CnnShape::default(),
+        };
+        let tensors: Vec<_> = policy::untrained_weights(&shape, &mut rand::rng())
+            .unwrap()
+            .into_iter()
+            .collect();
+        let payload = weights::encode(run, version, &shape, &tensors, (0, 0)).encode_to_vec();
+        (sign(key, &payload), payload)
+    }
+
+    fn sign(key: &SigningKey, payload: &[u8]) -> async_nats::HeaderMap {
+        let mut headers = nats::protocol_headers();
+        headers.insert(
+            signing::SIGNATURE_HEADER,
+            signing::sign_weights(key, payload).as_str(),
+        );
+        headers
+    }
+
+    #[test]
+    fn only_the_trainers_signed_weights_of_its_run_are_taken_and_the_rest_skipped() {
+        let trainer = SigningKey::from_bytes(&[3; 32]);
+        let key = trainer.verifying_key();
+        let (mut accept, incoming) = accept();
+        let run = Some(7);
+        let (headers, payload) = signed(&trainer, 7, 1);
+        assert_eq!(
+            accept.message(&key, run, Some(&headers), &payload),
+            Verdict::Taken
+        );
+        assert!(matches!(incoming.try_recv(), Ok(NetEvent::Weights(_))));
+
+        let (forged, forged_payload) = signed(&SigningKey::from_bytes(&[4; 32]), 7, 2);
+        let (replayed, replayed_payload) = signed(&trainer, 6, 3);
+        let mut other_protocol = headers.clone();
+        other_protocol.insert(nats::PROTOCOL_HEADER, "99");
+        let garbage = vec![0xff; 64];
+        let mut non_finite = Weights::decode(payload.as_slice()).unwrap();
+        non_finite.version = 4;
+        non_finite.tensors[0].data[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+        let non_finite = non_finite.encode_to_vec();
+        let cases: [(&str, Option<&async_nats::HeaderMap>, &[u8]); 6] = [
+            ("unsigned", None, &payload),
+            ("signed with another key", Some(&forged), &forged_payload),
+            ("another protocol", Some(&other_protocol), &payload),
+            ("no protobuf", Some(&sign(&trainer, &garbage)), &garbage),
+            ("a NaN", Some(&sign(&trainer, &non_finite)), &non_finite),
+            ("another run", Some(&replayed), &replayed_payload),
+        ];
+        for (case, headers, payload) in cases {
+            let verdict = accept.message(&key, run, headers, payload);
+            let skipped = match case {
+                "another run" => verdict == Verdict::OtherRun(6),
+                _ => matches!(verdict, Verdict::Skipped(_)),
+            };
+            assert!(skipped, "{case}: {verdict:?}");
+            assert!(incoming.try_recv().is_err(), "{case} reached the env loop");
+        }
+        // Before any trainer answered a hello, any signed run is taken.
+        assert_eq!(
+            accept.message(&key, None, Some(&replayed), &replayed_payload),
+            Verdict::Taken
+        );
+    }
+}
