@@ -1,10 +1,11 @@
-//! The trainer's signatures (Ed25519): on every weights message, and on its hello answers. A
+//! The trainer's signatures (Ed25519): on every weights message (Ed25519ph), and on its hello
+//! answers. A
 //! worker applies only weights that verify against the trainer's public key of its credentials,
 //! so no routing of the server's, known or not, can make it drive with weights the trainer did
 //! not make.
 
 use async_nats::HeaderMap;
-use ed25519_dalek::{Signature, Signer, Verifier};
+use ed25519_dalek::{Digest, Sha512, Signature, Signer, Verifier};
 pub use ed25519_dalek::{SigningKey, VerifyingKey};
 
 use super::proto::HelloReply;
@@ -12,14 +13,22 @@ use super::proto::HelloReply;
 /// The header of a weights message that holds its signature (hex).
 pub const SIGNATURE_HEADER: &str = "Rtrl-Signature";
 
-/// What a weights signature covers: these bytes, then the message's.
-const WEIGHTS_DOMAIN: &[u8] = b"rtrl weights\0";
+/// The context of a weights signature (Ed25519ph, RFC 8032: the message's SHA-512 signed, so
+/// that a weights message of megabytes is hashed once on either side, never copied).
+const WEIGHTS_CONTEXT: &[u8] = b"rtrl weights";
+/// What a hello signature covers: these bytes, then the answer's.
 const HELLO_DOMAIN: &[u8] = b"rtrl hello\0";
+
+fn digest(payload: &[u8]) -> Sha512 {
+    Sha512::new().chain_update(payload)
+}
 
 /// The signature of a weights message's `payload`, for its [`SIGNATURE_HEADER`].
 pub fn sign_weights(key: &SigningKey, payload: &[u8]) -> String {
-    let message = [WEIGHTS_DOMAIN, payload].concat();
-    hex::encode(key.sign(&message).to_bytes())
+    let signature = key
+        .sign_prehashed(digest(payload), Some(WEIGHTS_CONTEXT))
+        .expect("a context of 12 bytes is within Ed25519ph's 255");
+    hex::encode(signature.to_bytes())
 }
 
 /// Whether `payload` is signed by `key` in `headers`.
@@ -34,9 +43,12 @@ pub fn verify_weights(
     let mut bytes = [0; 64];
     hex::decode_to_slice(signature.as_str(), &mut bytes)
         .map_err(|_| "a malformed signature".to_string())?;
-    let message = [WEIGHTS_DOMAIN, payload].concat();
-    key.verify(&message, &Signature::from_bytes(&bytes))
-        .map_err(|_| "a signature that does not verify: not the trainer's".to_string())
+    key.verify_prehashed(
+        digest(payload),
+        Some(WEIGHTS_CONTEXT),
+        &Signature::from_bytes(&bytes),
+    )
+    .map_err(|_| "a signature that does not verify: not the trainer's".to_string())
 }
 
 fn hello_message(nonce: &[u8], run: u64, protocol: u32) -> Vec<u8> {
