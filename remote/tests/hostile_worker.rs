@@ -670,7 +670,11 @@ fn one_workers_credential_cannot_take_every_connection() {
         };
         let mut held = Vec::new();
         for _ in 0..4 {
-            held.push(connect("mallory").await.expect("within its account's limit"));
+            held.push(
+                connect("mallory")
+                    .await
+                    .expect("within its account's limit"),
+            );
         }
         let refused = connect("mallory").await;
         assert!(refused.is_err(), "a fifth connection of one account");
