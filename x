@@ -212,6 +212,14 @@ test_windows() {
   export WINEPREFIX="$PWD/target/wine-prefix" WINEDEBUG=-all
   "$RTRL_WINE" wineboot --init >/dev/null 2>&1
   local status=0
+  # The Windows program's own unit tests that need Windows (the console handler that lets go of
+  # every key as Windows ends the process), built beside rtrl.exe (release: its dependencies
+  # are the exe's) and run under Wine.
+  local unit_tests
+  unit_tests=$(cargo test --release --target "$WINDOWS_TARGET" --no-default-features --bin rtrl \
+    --no-run 2>&1 | grep -o "target/$WINDOWS_TARGET/release/deps/rtrl-[0-9a-f]*\.exe")
+  cp "$dir/bcryptprimitives.dll" "$(dirname "$unit_tests")/"
+  "$RTRL_WINE" "$unit_tests" stop:: --test-threads 1 || status=$?
   cargo test --test wine "$@" -- --ignored --test-threads 1 || status=$?
   "$(dirname "$(command -v "$RTRL_WINE")")/wineserver" -k 2>/dev/null || true
   return $status

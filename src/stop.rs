@@ -42,7 +42,7 @@ mod console {
     };
     use windows_sys::core::BOOL;
 
-    unsafe extern "system" fn on_event(event: u32) -> BOOL {
+    pub(super) unsafe extern "system" fn on_event(event: u32) -> BOOL {
         match event {
             CTRL_CLOSE_EVENT | CTRL_LOGOFF_EVENT | CTRL_SHUTDOWN_EVENT => {
                 super::STOP.store(true, Ordering::Relaxed);
@@ -63,5 +63,30 @@ mod console {
             return Err(std::io::Error::last_os_error());
         }
         Ok(())
+    }
+}
+
+/// Run under Wine by `./x test` (the Windows program's unit tests): the handler as Windows calls
+/// it. (Wine reports no key state for scan-code input to a process without a window, so that
+/// the keys go up is shown where it can be seen: `tests/live.rs` on the sim window, by the same
+/// release; here, that the release's SendInput calls succeed on Windows' code path.)
+#[cfg(all(test, windows))]
+mod tests {
+    use windows_sys::Win32::System::Console::{CTRL_C_EVENT, CTRL_CLOSE_EVENT};
+
+    use super::*;
+
+    #[test]
+    fn a_closed_console_raises_the_stop_flag_and_lets_go_of_every_key() {
+        // SAFETY: the handler, called as Windows calls it.
+        assert_eq!(
+            unsafe { console::on_event(CTRL_C_EVENT) },
+            0,
+            "Ctrl-C is ctrlc's"
+        );
+        assert!(!STOP.load(Ordering::Relaxed));
+        assert_eq!(unsafe { console::on_event(CTRL_CLOSE_EVENT) }, 1);
+        assert!(STOP.load(Ordering::Relaxed));
+        control::keyboard::release_every_key_anywhere().expect("SendInput takes every key-up");
     }
 }
