@@ -460,6 +460,7 @@ fn a_policy_whose_stored_config_makes_other_observations_is_refused_naming_both_
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
 
+#[cfg(unix)]
 #[test]
 fn serve_refuses_a_key_or_users_file_that_others_may_read_and_says_how_to_fix_it() {
     use std::os::unix::fs::PermissionsExt;
