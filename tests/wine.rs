@@ -32,11 +32,7 @@ fn windows_rtrl(args: &[&str]) -> Command {
     let exe = std::env::var_os("RTRL_WINDOWS_EXE")
         .unwrap_or_else(|| panic!("RTRL_WINDOWS_EXE is not set: {NEEDS_WINE}"));
     let mut command = Command::new(wine);
-    command
-        .arg(exe)
-        .args(args)
-        .env_remove("RTRL_CONFIG")
-        .env_remove("RTRL_TOKEN");
+    command.arg(exe).args(args).env_remove("RTRL_CONFIG");
     command
 }
 

@@ -176,7 +176,6 @@ impl Spawned {
     pub fn start_command(mut command: Command) -> Self {
         let mut child = command
             .env_remove("RTRL_CONFIG")
-            .env_remove("RTRL_TOKEN")
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
