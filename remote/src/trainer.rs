@@ -664,6 +664,30 @@ mod tests {
         RemoteTrainer::new(learning, settings)
     }
 
+    /// A segment of one step from and to an observation of zeros into `encoder`; the step ends
+    /// its episode (terminally) when `end`.
+    fn one_step(
+        encoder: &mut SampleEncoder,
+        space: &ObservationSpace,
+        action_dim: usize,
+        end: bool,
+    ) {
+        let observation = env::Observation {
+            floats: vec![0.0; space.float_len()],
+            images: None,
+        };
+        encoder.start(&observation).unwrap();
+        let step = OwnedStep {
+            action: vec![0.0; action_dim],
+            reward: 1.0,
+            terminal: end,
+            end,
+            delays: None,
+            next: observation,
+        };
+        encoder.push(&step).unwrap();
+    }
+
     #[test]
     fn a_workers_first_finished_lap_is_where_the_targets_anneal_counts_from() {
         let dir = tempfile::tempdir().unwrap();
@@ -671,22 +695,9 @@ mod tests {
         let (space, action_dim) = space();
         let mut reports = UpdateReports::new(trainer.learning.counters(), 1000);
         let mut encoder = SampleEncoder::new("w", None, false);
-        let observation = env::Observation {
-            floats: vec![0.0; space.float_len()],
-            images: None,
-        };
         // One-step episodes, each reported with its summary.
         let mut arrive = |trainer: &mut RemoteTrainer, sequence, finished| {
-            encoder.start(&observation).unwrap();
-            let step = OwnedStep {
-                action: vec![0.0; action_dim],
-                reward: 1.0,
-                terminal: true,
-                end: true,
-                delays: None,
-                next: observation.clone(),
-            };
-            encoder.push(&step).unwrap();
+            one_step(&mut encoder, &space, action_dim, true);
             encoder.episode(EpisodeSummary {
                 finished,
                 ..EpisodeSummary::default()
@@ -716,21 +727,8 @@ mod tests {
         let mut trainer = trainer(dir.path());
         let (space, action_dim) = space();
         let mut reports = UpdateReports::new(trainer.learning.counters(), 1000);
-        let observation = env::Observation {
-            floats: vec![0.0; space.float_len()],
-            images: None,
-        };
         let batch = |encoder: &mut SampleEncoder| {
-            encoder.start(&observation).unwrap();
-            let step = OwnedStep {
-                action: vec![0.0; action_dim],
-                reward: 1.0,
-                terminal: false,
-                end: false,
-                delays: None,
-                next: observation.clone(),
-            };
-            encoder.push(&step).unwrap();
+            one_step(encoder, &space, action_dim, false);
             encoder.take_batch(0, None).unwrap().unwrap()
         };
         let mut first_process = SampleEncoder::new("w", None, false);
